@@ -1,0 +1,49 @@
+"""The `halo-jax` command.
+
+Each subcommand lives in its own module under `halo_jax.commands` and exposes
+`register(subparsers)`; registration is cheap (no JAX import) so `--help` is fast. Bad input
+raises `halo_jax.errors.InputError`, printed here as one line with exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from halo_jax.errors import InputError
+
+# One line per subcommand module; the order is the order in `--help`.
+COMMAND_MODULES = [
+    "halo_jax.commands.bench",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="halo-jax",
+        description="HALO in JAX: learn a navigation reward from yes/no answers, then use it.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        result = args.func(args)
+    except InputError as err:
+        print(f"halo-jax {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"halo-jax {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Subcommands of `halo-jax`; each module exposes `register(subparsers)`."""

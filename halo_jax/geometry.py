@@ -1,0 +1,232 @@
+"""Camera model, ground homography, unicycle rollouts and trajectory masks.
+
+Conventions (DESIGN.md): robot frame x forward, y left, z up, theta counter-clockwise;
+actions are (v m/s, omega rad/s) with omega > 0 turning left. Camera frame is OpenCV's:
+x right, y down, z along the optical axis. Nothing here imports the rest of the package.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "CameraConfig",
+    "ground_homography",
+    "rollout_unicycle",
+    "trajectory_mask",
+    "trajectory_masks",
+    "cell_ground_points",
+]
+
+# Below this |omega| (rad/s) the arc is treated as a straight segment; the arc formulas
+# are only used away from it so no division by a tiny omega ever happens.
+_STRAIGHT_OMEGA = 1e-4
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraConfig:
+    """Pinhole camera on the robot.
+
+    Attributes:
+      fx, fy: focal lengths in pixels.
+      cx, cy: principal point in pixels.
+      width, height: image size in pixels.
+      height_m: height of the optical centre above the ground (m).
+      pitch_rad: downward tilt of the optical axis (rad, positive = looking down).
+      x_m: forward offset of the optical centre from the robot origin (m, default 0.0: ours).
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    height_m: float
+    pitch_rad: float
+    x_m: float = 0.0
+
+    @classmethod
+    def scand_jackal(cls) -> "CameraConfig":
+        """SCAND Jackal: 1280x720, fx 640, fy 637, 0.40 m high, pitched 12.5 deg down (DESIGN.md)."""
+        return cls(640.0, 637.0, 640.0, 360.0, 1280, 720, 0.40, math.radians(12.5))
+
+    @classmethod
+    def scand_spot(cls) -> "CameraConfig":
+        """SCAND Spot: same intrinsics as the Jackal, 0.76 m high, level (DESIGN.md)."""
+        return cls(640.0, 637.0, 640.0, 360.0, 1280, 720, 0.76, 0.0)
+
+    @classmethod
+    def preset(cls, name: str) -> "CameraConfig":
+        """Camera preset by name: 'jackal' or 'spot'."""
+        presets = {"jackal": cls.scand_jackal, "spot": cls.scand_spot}
+        if name not in presets:
+            raise ValueError(f"unknown camera preset {name!r}; expected one of {sorted(presets)}")
+        return presets[name]()
+
+    def resized(self, width: int, height: int) -> "CameraConfig":
+        """The same camera with its image scaled to (width, height) (intrinsics scale with it)."""
+        sx, sy = width / self.width, height / self.height
+        return dataclasses.replace(
+            self, fx=self.fx * sx, fy=self.fy * sy, cx=self.cx * sx, cy=self.cy * sy,
+            width=int(width), height=int(height))
+
+    def center_cropped(self, size: int) -> "CameraConfig":
+        """Resize the short side to `size`, then crop the centre `size` x `size` (DINOv2's eval transform)."""
+        s = size / min(self.width, self.height)
+        w, h = round(self.width * s), round(self.height * s)
+        scaled = self.resized(w, h)
+        left, top = (w - size) // 2, (h - size) // 2
+        return dataclasses.replace(scaled, cx=scaled.cx - left, cy=scaled.cy - top, width=size, height=size)
+
+
+def _ground_to_camera(camera: CameraConfig) -> np.ndarray:
+    """(3,3) map from the ground point (x, y, 1) to camera coordinates (Xc, Yc, Zc)."""
+    s, c = math.sin(camera.pitch_rad), math.cos(camera.pitch_rad)
+    h, x0 = camera.height_m, camera.x_m
+    # Camera axes in the robot frame: right = -y, down = (-sin p, 0, -cos p), forward = (cos p, 0, -sin p);
+    # the ground point relative to the optical centre is (x - x0, y, -h).
+    return np.array(
+        [[0.0, -1.0, 0.0],
+         [-s, 0.0, s * x0 + h * c],
+         [c, 0.0, -c * x0 + h * s]],
+        dtype=np.float64,
+    )
+
+
+def _intrinsics(camera: CameraConfig) -> np.ndarray:
+    return np.array([[camera.fx, 0.0, camera.cx], [0.0, camera.fy, camera.cy], [0.0, 0.0, 1.0]])
+
+
+def ground_homography(camera: CameraConfig) -> jnp.ndarray:
+    """Homography from the ground plane to the image.
+
+    Args:
+      camera: the camera.
+    Returns:
+      (3,3) float32 H with (u, v, 1) ~ H @ (x, y, 1) for a ground point (x forward, y left, m)
+      in the robot frame and its pixel (u right, v down). Points behind the camera also map
+      (with a negative last coordinate); callers test the sign.
+    """
+    return jnp.asarray(_intrinsics(camera) @ _ground_to_camera(camera), dtype=jnp.float32)
+
+
+def rollout_unicycle(action: jnp.ndarray, horizon_s: float = 3.0, dt: float = 0.1) -> jnp.ndarray:
+    """Poses of a unicycle holding `action` from the origin.
+
+    Exact arcs: x = v sin(wt)/w, y = v (1 - cos wt)/w, theta = wt, written with sinc so that
+    they are exact and smooth as omega -> 0 (gradients included).
+
+    Args:
+      action: (2,) (v m/s, omega rad/s).
+      horizon_s: duration (s, static).
+      dt: step (s, static).
+    Returns:
+      (T+1, 3) float32 poses (x, y, theta) at t = 0, dt, ..., T*dt with T = round(horizon_s/dt).
+    """
+    steps = int(round(horizon_s / dt))
+    t = jnp.arange(steps + 1, dtype=jnp.float32) * dt
+    action = jnp.asarray(action, jnp.float32)
+    v, w = action[0], action[1]
+    theta = w * t
+    # sin(wt)/w = t sinc(wt/pi); (1 - cos wt)/w = t sin(wt/2) sinc(wt/(2 pi)).
+    x = v * t * jnp.sinc(theta / jnp.pi)
+    y = v * t * jnp.sin(theta / 2) * jnp.sinc(theta / (2 * jnp.pi))
+    return jnp.stack([x, y, theta], axis=-1)
+
+
+def cell_ground_points(camera: CameraConfig, mask_hw: tuple[int, int] = (32, 32)):
+    """Ground point seen at the centre of each mask cell.
+
+    The mask grid covers the whole image: cell (i, j) spans rows [i*H/h, (i+1)*H/h) and
+    columns [j*W/w, (j+1)*W/w).
+
+    Returns:
+      points: (h, w, 2) float32 ground (x, y) in metres (0 where invalid);
+      valid: (h, w) bool, False for cells whose centre ray does not hit the ground in
+      front of the camera (at or above the horizon).
+    """
+    mh, mw = mask_hw
+    u = (np.arange(mw) + 0.5) * camera.width / mw
+    v = (np.arange(mh) + 0.5) * camera.height / mh
+    uu, vv = np.meshgrid(u, v)  # (h, w)
+    pix = np.stack([uu, vv, np.ones_like(uu)], axis=-1)
+    h_inv = np.linalg.inv(_intrinsics(camera) @ _ground_to_camera(camera))
+    g = pix @ h_inv.T
+    denom = g[..., 2]
+    safe = np.where(np.abs(denom) > 1e-12, denom, 1.0)
+    xy = g[..., :2] / safe[..., None]
+    cam = np.concatenate([xy, np.ones_like(xy[..., :1])], axis=-1) @ _ground_to_camera(camera).T
+    valid = (np.abs(denom) > 1e-12) & (cam[..., 2] > 1e-6)
+    xy = np.where(valid[..., None], xy, 0.0)
+    return jnp.asarray(xy, jnp.float32), jnp.asarray(valid)
+
+
+def _corridor_membership(points, valid, action, horizon_s, robot_width_m):
+    """1.0 where a ground point lies in the corridor swept by holding `action` for `horizon_s`.
+
+    The corridor is the region swept by the robot's width-`robot_width_m` axle segment, i.e.
+    for an arc of radius R the annulus sector R +- w/2 over the swept angle, and for a
+    straight line the rectangle 0 <= x <= vT, |y| <= w/2.
+    """
+    v, w = action[0], action[1]
+    px, py = points[..., 0], points[..., 1]
+    # Reversing v is a point reflection of the whole path: map the point instead.
+    backwards = v < 0
+    px = jnp.where(backwards, -px, px)
+    py = jnp.where(backwards, -py, py)
+    v = jnp.abs(v)
+    # A right turn is the mirror image of a left turn.
+    right = w < 0
+    py = jnp.where(right, -py, py)
+    w = jnp.abs(w)
+    half = 0.5 * robot_width_m
+    length = v * horizon_s
+
+    straight = w < _STRAIGHT_OMEGA
+    in_straight = (px >= 0.0) & (px <= length) & (jnp.abs(py) <= half)
+
+    w_safe = jnp.where(straight, 1.0, w)
+    radius = v / w_safe
+    # Angle of the point around the turning centre (0, R), measured from the start (0, -R), ccw.
+    phi = jnp.arctan2(px, radius - py)
+    phi = jnp.mod(phi, 2 * jnp.pi)
+    swept = w_safe * horizon_s
+    dist = jnp.hypot(px, radius - py)
+    in_arc = (phi <= swept) & (jnp.abs(dist - radius) <= half)
+
+    inside = jnp.where(straight, in_straight, in_arc) & valid & (v > 0)
+    return inside.astype(jnp.float32)
+
+
+def trajectory_mask(action, camera: CameraConfig, *, mask_hw=(32, 32), horizon_s: float = 3.0,
+                    robot_width_m: float = 0.6) -> jnp.ndarray:
+    """Binary image-space mask of the ground the robot would cover holding `action`.
+
+    Args:
+      action: (2,) (v m/s, omega rad/s).
+      camera: the camera (static).
+      mask_hw: mask size (static, default 32 x 32 from the paper's appendix).
+      horizon_s: how long the action is held (s, default 3.0: the paper's 3-second trajectories).
+      robot_width_m: corridor width (m, default 0.6: ours, about a Jackal/Spot body).
+    Returns:
+      (h, w) float32 in {0, 1}: cell (i, j) is 1 where the ground seen at the cell's centre lies
+      in the corridor; cells at or above the horizon are 0.
+    """
+    points, valid = cell_ground_points(camera, tuple(mask_hw))
+    action = jnp.asarray(action, jnp.float32)
+    return _corridor_membership(points, valid, action, horizon_s, robot_width_m)
+
+
+def trajectory_masks(actions, camera: CameraConfig, *, mask_hw=(32, 32), horizon_s: float = 3.0,
+                     robot_width_m: float = 0.6) -> jnp.ndarray:
+    """Vectorised `trajectory_mask`: actions (..., 2) -> masks (..., h, w) float32."""
+    points, valid = cell_ground_points(camera, tuple(mask_hw))
+    actions = jnp.asarray(actions, jnp.float32)
+    flat = actions.reshape(-1, 2)
+    masks = jax.vmap(lambda a: _corridor_membership(points, valid, a, horizon_s, robot_width_m))(flat)
+    return masks.reshape(actions.shape[:-1] + tuple(mask_hw))
