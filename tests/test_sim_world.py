@@ -1,0 +1,72 @@
+import numpy as np
+import pytest
+
+from halo_jax.errors import InputError
+from halo_jax.sim import world as W
+
+
+def _np_box_distance(p, c, half, yaw):
+    """Distance from point p to an oriented rectangle (0 inside)."""
+    d = p - c
+    cs, sn = np.cos(yaw), np.sin(yaw)
+    local = np.array([cs * d[0] + sn * d[1], -sn * d[0] + cs * d[1]])
+    q = np.maximum(np.abs(local) - half, 0.0)
+    return float(np.hypot(*q))
+
+
+def _clearance(w, p):
+    w = {k: np.asarray(v) for k, v in vars(w).items()}
+    dists = [_np_box_distance(p, w["box_center"][i], w["box_half"][i], w["box_yaw"][i])
+             for i in np.flatnonzero(w["box_valid"])]
+    dists += [float(np.hypot(*(p - w["cyl_center"][i])) - w["cyl_radius"][i]) for i in np.flatnonzero(w["cyl_valid"])]
+    return min(dists) if dists else np.inf
+
+
+def test_same_seed_same_world_and_different_seeds_differ():
+    a, b, c = W.make_world("plaza", 3), W.make_world("plaza", 3), W.make_world("plaza", 4)
+    for f in ("terrain_rgb", "box_center", "ped_pos", "goal"):
+        np.testing.assert_array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)))
+    assert not np.array_equal(np.asarray(a.terrain_rgb), np.asarray(c.terrain_rgb))
+
+
+@pytest.mark.parametrize("family", W.FAMILIES)
+def test_every_family_has_fixed_shapes_and_free_start_and_goal(family):
+    shape = W.WorldShape()
+    for seed in range(6):
+        w = W.make_world(family, seed)
+        assert w.terrain.shape == shape.raster_hw and w.terrain_rgb.dtype == np.uint8
+        assert w.box_center.shape == (shape.max_boxes, 2) and w.cyl_radius.shape == (shape.max_cylinders,)
+        assert w.ped_pos.shape == (shape.max_pedestrians, 2)
+        # Start and goal are clear of obstacles by more than a Husky's half width.
+        assert _clearance(w, np.asarray(w.start[:2])) > 0.4
+        assert _clearance(w, np.asarray(w.goal)) > 0.4
+        # Glass only on valid boxes; padding far away.
+        assert not np.any(np.asarray(w.box_glass) & ~np.asarray(w.box_valid))
+        assert np.all(np.asarray(w.box_center)[~np.asarray(w.box_valid)] > 1e3)
+
+
+def test_scenarios_mirror_the_paper():
+    cross = W.make_world("eval_crosswalk", 0)
+    assert np.any(np.asarray(cross.terrain) == W.CROSSWALK) and int(cross.ped_valid.sum()) >= 2
+    low = W.make_world("eval_lowlight", 0)
+    assert float(low.light) < 0.5 and float(low.noise) > 0 and int(low.ped_valid.sum()) >= 2
+    hall = W.make_world("eval_glass_hallway", 0)
+    assert int(hall.box_glass.sum()) >= 4 and np.all(np.asarray(hall.terrain) == W.FLOOR)
+
+
+def test_stack_save_load_roundtrip(tmp_path):
+    ws = W.stack_worlds([W.make_world(f, 0) for f in W.TRAIN_FAMILIES])
+    assert ws.terrain.shape[0] == len(W.TRAIN_FAMILIES)
+    one = W.unstack_world(ws, 2)
+    W.save_world(tmp_path / "w.npz", one)
+    back = W.load_world(tmp_path / "w.npz")
+    for f in ("terrain", "box_glass", "ped_pref_vel", "family", "start"):
+        np.testing.assert_array_equal(np.asarray(getattr(back, f)), np.asarray(getattr(one, f)))
+    assert int(back.family) == W.FAMILIES.index("corridor")
+
+
+def test_bad_inputs():
+    with pytest.raises(InputError, match="family"):
+        W.make_world("moon", 0)
+    with pytest.raises(InputError, match="bad.npz"):
+        W.load_world("/nonexistent/bad.npz")
