@@ -1,0 +1,125 @@
+"""Reward-model losses: Plackett-Luce (Eq. 5) and the appendix's three regularisers.
+
+Every loss takes the action axis last and maps over any leading batch axes. `halo_loss`
+combines them and returns `(loss, info)` with scalar, namespaced info.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+__all__ = [
+    "LossWeights",
+    "plackett_luce_loss",
+    "diversity_loss",
+    "focal_loss",
+    "l2_loss",
+    "halo_loss",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class LossWeights:
+    """Weights and constants of the total reward loss (appendix, Sec. A.3.1).
+
+    Attributes:
+      diversity: lambda_1 (paper: 2.0).
+      l2: lambda_2 (paper: 0.01).
+      focal: lambda_3 (paper: 0.05).
+      diversity_c: c, the reward/action-distance proportionality of the diversity hinge
+        (paper: unspecified; ours: 0.5, which admits |dr| in [0.5, 2] x ||da||).
+      focal_gamma: gamma of the focal term (paper: unspecified; ours: 2.0 as in focal losses).
+    """
+
+    diversity: float = 2.0
+    l2: float = 0.01
+    focal: float = 0.05
+    diversity_c: float = 0.5
+    focal_gamma: float = 2.0
+
+
+def plackett_luce_loss(rewards, ranking) -> jnp.ndarray:
+    """Negative log-likelihood of a ranking under the Plackett-Luce model (paper Eq. 5).
+
+    L = -sum_{i<n} theta_sigma(i) + sum_{i<n} log sum_{j>=i} exp(theta_sigma(j)); the i = n term
+    is identically 0 so summing over all n is the same. The suffix log-sum-exp is a reverse
+    cumulative logsumexp, stable for |reward| up to 1e4 and beyond.
+
+    Args:
+      rewards: (..., n) predicted rewards theta.
+      ranking: (..., n) int permutation sigma (best first).
+    Returns:
+      (...) float32 losses.
+    """
+    rewards = jnp.asarray(rewards, jnp.float32)
+    ranked = jnp.take_along_axis(rewards, jnp.asarray(ranking, jnp.int32), axis=-1)
+    suffix = jax.lax.cumlogsumexp(ranked, axis=ranked.ndim - 1, reverse=True)
+    return jnp.sum(suffix - ranked, axis=-1)
+
+
+def _pairwise(x):
+    """(..., n, d) -> (..., n, n) Euclidean distances, with a safe gradient at 0."""
+    diff = x[..., :, None, :] - x[..., None, :, :]
+    sq = jnp.sum(diff**2, axis=-1)
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+def diversity_loss(rewards, actions, c: float = 0.5) -> jnp.ndarray:
+    """Symmetric hinge that ties reward gaps to action distances (appendix).
+
+    mean over pairs i < j of max(0, ||a_i - a_j|| - |r_i - r_j| / c) + max(0, c |r_i - r_j| - ||a_i - a_j||).
+
+    Args:
+      rewards: (..., n); actions: (..., n, 2); c: proportionality constant.
+    Returns:
+      (...) float32.
+    """
+    rewards = jnp.asarray(rewards, jnp.float32)
+    n = rewards.shape[-1]
+    da = _pairwise(jnp.asarray(actions, jnp.float32))
+    dr = jnp.abs(rewards[..., :, None] - rewards[..., None, :])
+    hinge = jax.nn.relu(da - dr / c) + jax.nn.relu(c * dr - da)
+    upper = jnp.triu(jnp.ones((n, n), bool), k=1)
+    return jnp.sum(jnp.where(upper, hinge, 0.0), axis=(-2, -1)) / (n * (n - 1) / 2)
+
+
+def focal_loss(rewards, targets, gamma: float = 2.0) -> jnp.ndarray:
+    """Focal regression: mean over actions of (r_hat - r)^2 |r_hat - r|^gamma. Returns (...)."""
+    err = jnp.asarray(rewards, jnp.float32) - jnp.asarray(targets, jnp.float32)
+    abs_err = jnp.abs(err)
+    # |e|^gamma with a safe gradient at e = 0 for any gamma >= 0.
+    powered = jnp.where(abs_err > 0, jnp.power(jnp.where(abs_err > 0, abs_err, 1.0), gamma), 0.0)
+    return jnp.mean(err**2 * powered, axis=-1)
+
+
+def l2_loss(rewards) -> jnp.ndarray:
+    """||r_hat||_2^2 over the action axis (appendix); the batch mean is taken by `halo_loss`."""
+    return jnp.sum(jnp.asarray(rewards, jnp.float32) ** 2, axis=-1)
+
+
+def halo_loss(rewards, actions, ranking, targets, weights: LossWeights = LossWeights(),
+              *, diversity_weight=None, l2_weight=None, focal_weight=None):
+    """L_total = L_PL + l1 L_div + l2 L_L2 + l3 L_focal, averaged over the batch.
+
+    The three `*_weight` keyword arguments override `weights` and may be traced arrays (a
+    vmapped sweep over lambda_1, say).
+
+    Args:
+      rewards: (B, n) predicted; actions: (B, n, 2); ranking: (B, n) int; targets: (B, n) Pref.
+    Returns:
+      (loss scalar, info dict of scalars: loss/total, loss/pl, loss/div, loss/l2, loss/focal).
+    """
+    l1 = weights.diversity if diversity_weight is None else diversity_weight
+    l2w = weights.l2 if l2_weight is None else l2_weight
+    l3 = weights.focal if focal_weight is None else focal_weight
+    pl = jnp.mean(plackett_luce_loss(rewards, ranking))
+    div = jnp.mean(diversity_loss(rewards, actions, weights.diversity_c))
+    l2 = jnp.mean(l2_loss(rewards))
+    focal = jnp.mean(focal_loss(rewards, targets, weights.focal_gamma))
+    total = pl + l1 * div + l2w * l2 + l3 * focal
+    info = {"loss/total": total, "loss/pl": pl, "loss/div": div, "loss/l2": l2, "loss/focal": focal}
+    return total, info
