@@ -26,7 +26,12 @@ install-test: $(VENV)/.installed-test
 demo: $(VENV)/.installed
 	$(VENV)/bin/halo-jax grid-demo --out $(DEMO_OUT)
 
-test: $(VENV)/.installed-test
+# The annotation tool's end-to-end test drives Debian's headless Chromium (root on CI).
+.PHONY: browser-deps
+browser-deps:
+	@(command -v chromium && command -v chromedriver) >/dev/null || (apt-get update && apt-get install -y chromium chromium-driver)
+
+test: $(VENV)/.installed-test browser-deps
 	$(PY) -m pytest
 
 clean:
