@@ -10,8 +10,10 @@ every later stage (annotation, features, training, the simulator's recordings) r
       frames.idx.npy   (T+1,) int64 byte offsets: frame i is frames.jpg[idx[i]:idx[i+1]]
       odometry.npz     stamps (T,) float64 s, x, y, yaw (T,) float64 m / rad,
                        v (T,) float64 m/s, omega (T,) float64 rad/s (body frame, omega>0 = left)
-      scan.npz         optional: ranges (T,B) float32 m (inf = no return, NaN = no scan
-                       matched this frame), angles (B,) float32 rad (0 = forward, >0 = left)
+      scan.npz         optional: ranges (T,B) float32 m (inf = no return; NaN = not observed:
+                       no scan matched this frame, or a beam outside the sensor's field of
+                       view), angles (B,) float32 rad (0 = forward, >0 = left)
+      joy.npz          optional (extraction): axes (T,A) float32, buttons (T,NB) int32
 
 Later stages add their own files next to these (`answers.json`, `features.npy`,
 `features.json`); `read_episode` ignores them.
@@ -42,6 +44,7 @@ FRAMES_FILE = "frames.jpg"
 INDEX_FILE = "frames.idx.npy"
 ODOMETRY_FILE = "odometry.npz"
 SCAN_FILE = "scan.npz"
+_RESERVED = {"odometry", "scan", "frames", "meta", "answers", "features"}
 
 #: JPEG quality used when `write_episode` is given decoded images (ours; SCAND's own frames
 #: are passed through as recorded, never re-encoded).
@@ -63,7 +66,8 @@ class Episode:
       pose: (T, 3) float64 x m, y m, yaw rad in the odometry frame.
       v: (T,) float64 forward speed, m/s, body frame.
       omega: (T,) float64 yaw rate, rad/s, counter-clockwise (left) positive.
-      scan: (T, B) float32 ranges in m, or None. inf = no return; a row of NaN = no scan matched.
+      scan: (T, B) float32 ranges in m, or None. inf = no return; NaN = not observed (a row
+        of NaN: no scan matched that frame).
       scan_angles: (B,) float32 beam angles in rad (0 forward, >0 left), or None.
       offsets: (T+1,) int64 byte offsets of the frames in `frames.jpg`.
     """
@@ -104,6 +108,20 @@ class Episode:
     def image(self, i: int) -> np.ndarray:
         """Frame `i` decoded: (H, W, 3) uint8 RGB."""
         return decode_jpeg(self.jpeg(i), where=f"{self.path / FRAMES_FILE} frame {i}")
+
+    def extra(self, name: str) -> dict[str, np.ndarray] | None:
+        """The per-frame arrays written with `write_episode(extras={name: ...})`, or None.
+
+        Extraction stores the joystick as "joy": axes (T, A) float32 and buttons (T, NB)
+        int32, nearest message within the tolerance (NaN axes / -1 buttons where none)."""
+        f = self.path / f"{name}.npz"
+        if not f.exists():
+            return None
+        try:
+            with np.load(f, allow_pickle=False) as z:
+                return {k: z[k] for k in z.files}
+        except (OSError, ValueError, EOFError) as err:
+            raise InputError(f"{f}: unreadable ({err})") from None
 
 
 def decode_jpeg(data: bytes, *, where: str = "JPEG") -> np.ndarray:
@@ -192,6 +210,7 @@ def write_episode(
     scan=None,
     scan_angles=None,
     meta: dict[str, Any] | None = None,
+    extras: dict[str, dict[str, np.ndarray]] | None = None,
     jpeg_quality: int = DEFAULT_JPEG_QUALITY,
     overwrite: bool = False,
 ) -> Path:
@@ -208,6 +227,8 @@ def write_episode(
       scan_angles: (B,) beam angles in rad.
       meta: JSON-serialisable fields to record (source, robot, topics, rate, counts ...). The
         format fields (`format`, `version`, `num_frames`, `image_hw`, `scan_beams`) are set here.
+      extras: optional per-frame arrays stored as `<name>.npz` (each array (T, ...)), e.g.
+        {"joy": {"axes": (T, A), "buttons": (T, NB)}}; read back with `Episode.extra(name)`.
       overwrite: replace an existing episode at `path` (its answers/features go with it).
 
     Raises:
@@ -232,14 +253,16 @@ def write_episode(
     if (images is None) == (jpeg_bytes is None):
         raise InputError("write_episode: pass exactly one of images= or jpeg_bytes=")
     if images is not None:
-        frames = [encode_jpeg(im, quality=jpeg_quality) for im in images]
+        frames: Sequence[bytes] = [encode_jpeg(im, quality=jpeg_quality) for im in images]
         src = "images"
     else:
-        frames = [bytes(b) for b in jpeg_bytes]
+        # Any sequence of bytes works (e.g. one reading frames lazily from a spill file):
+        # frames are streamed to disk one at a time.
+        frames = jpeg_bytes
         src = "jpeg_bytes"
     if len(frames) != t:
         raise InputError(f"{src}: expected {t} frames (one per stamp), got {len(frames)}")
-    image_hw = _jpeg_hw(frames[0], f"{src}[0]")
+    image_hw = _jpeg_hw(bytes(frames[0]), f"{src}[0]")
 
     if (scan is None) != (scan_angles is None):
         raise InputError("scan: scan and scan_angles go together")
@@ -266,15 +289,29 @@ def write_episode(
     except (TypeError, ValueError) as err:
         raise InputError(f"meta: {err}") from None
 
-    offsets = np.zeros(t + 1, dtype=np.int64)
-    offsets[1:] = np.cumsum([len(b) for b in frames])
+    extras = dict(extras or {})
+    for name, arrays in extras.items():
+        if name in _RESERVED or not name.isidentifier():
+            raise InputError(f"extras: bad name {name!r}")
+        for key, a in arrays.items():
+            a = np.asarray(a)
+            if a.dtype == object or a.ndim == 0 or a.shape[0] != t:
+                raise InputError(f"extras[{name!r}][{key!r}]: expected ({t}, ...) numeric, "
+                                 f"got {a.dtype} {a.shape}")
 
+    offsets = np.zeros(t + 1, dtype=np.int64)
     tmp = atomic_directory(path)
     try:
         with open(tmp / FRAMES_FILE, "wb") as f:
-            for b in frames:
+            for i in range(t):
+                b = bytes(frames[i])
+                if b[:2] != b"\xff\xd8":
+                    raise InputError(f"{src}[{i}]: not JPEG data")
                 f.write(b)
+                offsets[i + 1] = offsets[i] + len(b)
         np.save(tmp / INDEX_FILE, offsets)
+        for name, arrays in extras.items():
+            np.savez(tmp / f"{name}.npz", **{k: np.asarray(a) for k, a in arrays.items()})
         np.savez(tmp / ODOMETRY_FILE, stamps=stamps, x=pose[:, 0], y=pose[:, 1], yaw=pose[:, 2],
                  v=v, omega=omega)
         if scan is not None:
