@@ -15,6 +15,7 @@ from halo_jax.errors import InputError
 
 # One line per subcommand module; the order is the order in `--help`.
 COMMAND_MODULES = [
+    "halo_jax.commands.preferences",
     "halo_jax.commands.bench",
     "halo_jax.commands.extract",
     "halo_jax.commands.annotate",

@@ -8,6 +8,7 @@ x right, y down, z along the optical axis. Nothing here imports the rest of the 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import jax
 import jax.numpy as jnp
@@ -139,17 +140,8 @@ def rollout_unicycle(action: jnp.ndarray, horizon_s: float = 3.0, dt: float = 0.
     return jnp.stack([x, y, theta], axis=-1)
 
 
-def cell_ground_points(camera: CameraConfig, mask_hw: tuple[int, int] = (32, 32)):
-    """Ground point seen at the centre of each mask cell.
-
-    The mask grid covers the whole image: cell (i, j) spans rows [i*H/h, (i+1)*H/h) and
-    columns [j*W/w, (j+1)*W/w).
-
-    Returns:
-      points: (h, w, 2) float32 ground (x, y) in metres (0 where invalid);
-      valid: (h, w) bool, False for cells whose centre ray does not hit the ground in
-      front of the camera (at or above the horizon).
-    """
+@functools.lru_cache(maxsize=64)
+def _cell_ground_points_np(camera: CameraConfig, mask_hw: tuple[int, int]):
     mh, mw = mask_hw
     u = (np.arange(mw) + 0.5) * camera.width / mw
     v = (np.arange(mh) + 0.5) * camera.height / mh
@@ -162,8 +154,25 @@ def cell_ground_points(camera: CameraConfig, mask_hw: tuple[int, int] = (32, 32)
     xy = g[..., :2] / safe[..., None]
     cam = np.concatenate([xy, np.ones_like(xy[..., :1])], axis=-1) @ _ground_to_camera(camera).T
     valid = (np.abs(denom) > 1e-12) & (cam[..., 2] > 1e-6)
-    xy = np.where(valid[..., None], xy, 0.0)
-    return jnp.asarray(xy, jnp.float32), jnp.asarray(valid)
+    xy = np.where(valid[..., None], xy, 0.0).astype(np.float32)
+    xy.flags.writeable = False
+    valid.flags.writeable = False
+    return xy, valid
+
+
+def cell_ground_points(camera: CameraConfig, mask_hw: tuple[int, int] = (32, 32)):
+    """Ground point seen at the centre of each mask cell.
+
+    The mask grid covers the whole image: cell (i, j) spans rows [i*H/h, (i+1)*H/h) and
+    columns [j*W/w, (j+1)*W/w).
+
+    Returns:
+      points: (h, w, 2) float32 ground (x, y) in metres (0 where invalid);
+      valid: (h, w) bool, False for cells whose centre ray does not hit the ground in
+      front of the camera (at or above the horizon).
+    """
+    xy, valid = _cell_ground_points_np(camera, tuple(mask_hw))
+    return jnp.asarray(xy), jnp.asarray(valid)
 
 
 def _corridor_membership(points, valid, action, horizon_s, robot_width_m):
@@ -171,18 +180,19 @@ def _corridor_membership(points, valid, action, horizon_s, robot_width_m):
 
     The corridor is the region swept by the robot's width-`robot_width_m` axle segment, i.e.
     for an arc of radius R the annulus sector R +- w/2 over the swept angle, and for a
-    straight line the rectangle 0 <= x <= vT, |y| <= w/2.
+    straight line the rectangle 0 <= x <= vT, |y| <= w/2. Written without atan2, hypot or
+    square roots (sector tests by cross products, radii compared in squares relative to R^2),
+    because this runs for every cell of every candidate of every frame.
     """
     v, w = action[0], action[1]
     px, py = points[..., 0], points[..., 1]
     # Reversing v is a point reflection of the whole path: map the point instead.
-    backwards = v < 0
-    px = jnp.where(backwards, -px, px)
-    py = jnp.where(backwards, -py, py)
+    flip = jnp.where(v < 0, -1.0, 1.0)
+    px = px * flip
+    py = py * flip
     v = jnp.abs(v)
     # A right turn is the mirror image of a left turn.
-    right = w < 0
-    py = jnp.where(right, -py, py)
+    py = py * jnp.where(w < 0, -1.0, 1.0)
     w = jnp.abs(w)
     half = 0.5 * robot_width_m
     length = v * horizon_s
@@ -192,15 +202,44 @@ def _corridor_membership(points, valid, action, horizon_s, robot_width_m):
 
     w_safe = jnp.where(straight, 1.0, w)
     radius = v / w_safe
-    # Angle of the point around the turning centre (0, R), measured from the start (0, -R), ccw.
-    phi = jnp.arctan2(px, radius - py)
-    phi = jnp.mod(phi, 2 * jnp.pi)
+    # Turning centre c = (0, R); with q = p - c, |q|^2 - R^2 = px^2 + py^2 - 2 R py.
+    rel = px * px + py * py - 2.0 * radius * py
+    upper = 2.0 * radius * half + half * half
+    lower = jnp.where(radius >= half, half * half - 2.0 * radius * half, -jnp.inf)
+    in_ring = (rel <= upper) & (rel >= lower)
+    # Angle of q counter-clockwise from the start direction (0, -1) must lie in [0, wT]:
+    # q is within pi ccw of the start iff qx >= 0; the end direction e = (sin wT, -cos wT) is
+    # within pi ccw of q iff cross(q, e) >= 0. Sectors wider than pi are unions of the two.
     swept = w_safe * horizon_s
-    dist = jnp.hypot(px, radius - py)
-    in_arc = (phi <= swept) & (jnp.abs(dist - radius) <= half)
+    qx, qy = px, py - radius
+    after_start = qx >= 0.0
+    before_end = (-qx * jnp.cos(swept) - qy * jnp.sin(swept)) >= 0.0
+    in_sector = jnp.where(swept <= jnp.pi, after_start & before_end, after_start | before_end)
+    in_sector = in_sector | (swept >= 2 * jnp.pi)
+    in_arc = in_ring & in_sector
 
     inside = jnp.where(straight, in_straight, in_arc) & valid & (v > 0)
     return inside.astype(jnp.float32)
+
+
+def _visible_rows(valid) -> int:
+    """First mask row from which every cell sees the ground, if the invisible cells are exactly
+    the rows above it (a level or downward-pitched camera); otherwise 0."""
+    valid = np.asarray(valid)
+    rows = valid.all(axis=1)
+    first = int(np.argmax(rows)) if rows.any() else valid.shape[0]
+    if rows[first:].all() and not valid[:first].any():
+        return first
+    return 0
+
+
+def _masks(actions, camera, mask_hw, horizon_s, robot_width_m):
+    """(N, 2) -> (N, h, w): computes only the rows below the horizon, pads the rest with 0."""
+    points, valid = _cell_ground_points_np(camera, tuple(mask_hw))
+    top = _visible_rows(valid)
+    points, valid = points[top:], valid[top:]
+    masks = jax.vmap(lambda a: _corridor_membership(points, valid, a, horizon_s, robot_width_m))(actions)
+    return jnp.pad(masks, ((0, 0), (top, 0), (0, 0)))
 
 
 def trajectory_mask(action, camera: CameraConfig, *, mask_hw=(32, 32), horizon_s: float = 3.0,
@@ -217,16 +256,13 @@ def trajectory_mask(action, camera: CameraConfig, *, mask_hw=(32, 32), horizon_s
       (h, w) float32 in {0, 1}: cell (i, j) is 1 where the ground seen at the cell's centre lies
       in the corridor; cells at or above the horizon are 0.
     """
-    points, valid = cell_ground_points(camera, tuple(mask_hw))
     action = jnp.asarray(action, jnp.float32)
-    return _corridor_membership(points, valid, action, horizon_s, robot_width_m)
+    return _masks(action[None], camera, mask_hw, horizon_s, robot_width_m)[0]
 
 
 def trajectory_masks(actions, camera: CameraConfig, *, mask_hw=(32, 32), horizon_s: float = 3.0,
                      robot_width_m: float = 0.6) -> jnp.ndarray:
     """Vectorised `trajectory_mask`: actions (..., 2) -> masks (..., h, w) float32."""
-    points, valid = cell_ground_points(camera, tuple(mask_hw))
     actions = jnp.asarray(actions, jnp.float32)
-    flat = actions.reshape(-1, 2)
-    masks = jax.vmap(lambda a: _corridor_membership(points, valid, a, horizon_s, robot_width_m))(flat)
+    masks = _masks(actions.reshape(-1, 2), camera, mask_hw, horizon_s, robot_width_m)
     return masks.reshape(actions.shape[:-1] + tuple(mask_hw))
