@@ -1,0 +1,340 @@
+"""Camera renderer: a pinhole camera on the robot looking at a `World`.
+
+Per pixel (all pixels at once, no loops):
+  * ground: the inverse of `halo_jax.geometry.ground_homography(camera)` maps the pixel to the
+    ground point it sees (robot frame), which is moved into the world frame and looked up in the
+    terrain raster (nearest cell), with a fine procedural grain on top;
+  * obstacles and pedestrians: vertical prisms (boxes, cylinders) intersected with the pixel's
+    ray by the slab method (the 2-D footprint slab or circle, and the height slab [0, h]); the
+    nearest hit in front of the ground wins (depth ordering);
+  * glass boxes are not opaque: every pane in front of the nearest opaque surface tints what is
+    behind it (alpha per pane) and the nearest pane adds a view-dependent reflection of the sky;
+  * nothing hit above the horizon: a sky (or ceiling) gradient;
+  * lighting: Lambert shading with an ambient term, scaled by the world's light level; low light
+    adds Gaussian sensor noise of the world's noise level (when a key is given).
+
+Only the `max_boxes` / `max_circles` nearest primitives inside the field of view are intersected
+(static sizes), which keeps a 224 x 224 frame cheap. Camera pose: the optical centre sits
+`camera.x_m` ahead of the robot origin at `camera.height_m`, pitched down by `camera.pitch_rad`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from halo_jax.geometry import CameraConfig, ground_homography
+
+__all__ = ["RenderConfig", "default_camera", "render", "pixel_rays", "hash_unit"]
+
+_EPS = 1e-6
+_BIG = 1e9
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderConfig:
+    """Renderer settings (all ours).
+
+    Attributes:
+      max_boxes: boxes intersected per frame, the nearest in view (default 16).
+      max_circles: cylinders + pedestrians intersected per frame, the nearest in view (default 16).
+      draw_range_m: primitives farther than this are not drawn (m, default 30).
+      ambient: ambient light fraction (default 0.55).
+      sun: direction towards the light, world frame (normalised inside; default (0.4, 0.3, 0.86)).
+      glass_alpha: opacity of one glass pane (default 0.22).
+      glass_tint: colour a pane mixes in (RGB in [0, 1]; default pale blue-green).
+      reflection: strength of a pane's sky reflection at grazing view (default 0.45).
+      grain: amplitude of the ground's fine procedural grain (default 0.06).
+      grain_m: size of one grain cell (m, default 0.04).
+    """
+
+    max_boxes: int = 16
+    max_circles: int = 16
+    draw_range_m: float = 30.0
+    ambient: float = 0.55
+    sun: tuple[float, float, float] = (0.4, 0.3, 0.86)
+    glass_alpha: float = 0.22
+    glass_tint: tuple[float, float, float] = (0.72, 0.88, 0.9)
+    reflection: float = 0.45
+    grain: float = 0.06
+    grain_m: float = 0.04
+
+
+def default_camera(preset: str = "jackal", size: int = 224) -> CameraConfig:
+    """The robot preset's camera, centre-cropped to `size` x `size` (DINOv2's input)."""
+    return CameraConfig.preset(preset).center_cropped(size)
+
+
+@functools.lru_cache(maxsize=32)
+def _ray_table(camera: CameraConfig):
+    """Per-pixel ray directions in the robot frame (H*W, 3), ground points (H*W, 2), fov half-angle."""
+    u = np.arange(camera.width) + 0.5
+    v = np.arange(camera.height) + 0.5
+    uu, vv = np.meshgrid(u, v)
+    xn = (uu - camera.cx) / camera.fx
+    yn = (vv - camera.cy) / camera.fy
+    s, c = math.sin(camera.pitch_rad), math.cos(camera.pitch_rad)
+    d = np.stack([c - yn * s, -xn, -s - yn * c], axis=-1).reshape(-1, 3)
+    with jax.ensure_compile_time_eval():
+        h = np.asarray(ground_homography(camera), np.float64)
+    h_inv = np.linalg.inv(h)
+    pix = np.stack([uu, vv, np.ones_like(uu)], axis=-1).reshape(-1, 3)
+    g = pix @ h_inv.T
+    below = d[:, 2] < -_EPS
+    w = np.where(np.abs(g[:, 2]) > 1e-12, g[:, 2], 1.0)
+    ground = np.where(below[:, None], g[:, :2] / w[:, None], 0.0)
+    half_fov = float(np.max(np.abs(np.arctan2(d[:, 1], np.maximum(d[:, 0], 1e-3)))))
+    return d.astype(np.float32), ground.astype(np.float32), below, half_fov
+
+
+def pixel_rays(camera: CameraConfig) -> np.ndarray:
+    """(H, W, 3) unnormalised ray directions in the robot frame (x forward, y left, z up)."""
+    d, _, _, _ = _ray_table(camera)
+    return d.reshape(camera.height, camera.width, 3)
+
+
+def hash_unit(ix, iy, iz):
+    """Deterministic integer hash of three int32 lattice coordinates -> float32 in [-1, 1)."""
+    h = (ix.astype(jnp.uint32) * jnp.uint32(73856093)) ^ (iy.astype(jnp.uint32) * jnp.uint32(19349663)) \
+        ^ (iz.astype(jnp.uint32) * jnp.uint32(83492791))
+    h = h ^ (h >> 13)
+    h = h * jnp.uint32(0x5BD1E995)
+    h = h ^ (h >> 15)
+    return (h & jnp.uint32(0xFFFF)).astype(jnp.float32) / 32768.0 - 1.0
+
+
+def _select(score, k):
+    """Indices of the k smallest scores (all indices if k >= n)."""
+    n = score.shape[0]
+    if k >= n:
+        return jnp.arange(n)
+    return jax.lax.top_k(-score, k)[1]
+
+
+def _z_slab(zc, dz, height):
+    """Ray parameter interval where 0 <= z(t) <= height, z(t) = zc + t dz. Shapes broadcast."""
+    safe = jnp.where(jnp.abs(dz) > _EPS, dz, _EPS)
+    a = (height - zc) / safe
+    b = -zc / safe
+    lo = jnp.where(dz < -_EPS, a, jnp.where(dz > _EPS, b, -_BIG))
+    hi = jnp.where(dz < -_EPS, b, jnp.where(dz > _EPS, a, _BIG))
+    inside = (zc >= 0) & (zc <= height)
+    flat = jnp.abs(dz) <= _EPS
+    lo = jnp.where(flat & ~inside, _BIG, lo)
+    hi = jnp.where(flat & ~inside, -_BIG, hi)
+    return lo, hi
+
+
+def _box_hits(o, zc, d, center, half, yaw, height):
+    """Ray / vertical box intersections.
+
+    Args: o (2,) ray origin xy; zc () origin height; d (P, 3) directions (world);
+      center (K, 2), half (K, 2), yaw (K,), height (K,).
+    Returns: t (P, K) entry parameter along d (BIG where missed).
+    """
+    cs, sn = jnp.cos(yaw), jnp.sin(yaw)
+    rel = o[None, :] - center                                            # (K, 2)
+    olx = cs * rel[:, 0] + sn * rel[:, 1]                                # (K,)
+    oly = -sn * rel[:, 0] + cs * rel[:, 1]
+    dx, dy = d[:, 0:1], d[:, 1:2]                                        # (P, 1)
+    dlx = cs * dx + sn * dy                                              # (P, K)
+    dly = -sn * dx + cs * dy
+
+    def slab(ol, dl, h):
+        inv = 1.0 / jnp.where(jnp.abs(dl) > _EPS, dl, _EPS)
+        t1 = (-h - ol) * inv
+        t2 = (h - ol) * inv
+        return jnp.minimum(t1, t2), jnp.maximum(t1, t2)
+
+    nx0, fx0 = slab(olx, dlx, half[:, 0])
+    ny0, fy0 = slab(oly, dly, half[:, 1])
+    zlo, zhi = _z_slab(zc, d[:, 2:3], height[None, :])
+    entry = jnp.maximum(jnp.maximum(nx0, ny0), zlo)
+    exit_ = jnp.minimum(jnp.minimum(fx0, fy0), zhi)
+    return jnp.where((entry <= exit_) & (entry > 1e-4), entry, _BIG)
+
+
+def _box_normal(hit, z, center, half, yaw, height):
+    """Outward normal (P, 3) of the box face containing the hit point (hit (P, 2), z (P,), box params (P, ...))."""
+    cs, sn = jnp.cos(yaw), jnp.sin(yaw)
+    rel = hit - center
+    lx = cs * rel[:, 0] + sn * rel[:, 1]
+    ly = -sn * rel[:, 0] + cs * rel[:, 1]
+    # Distance of the hit point to each face plane; the nearest plane is the face hit.
+    gap_x = half[:, 0] - jnp.abs(lx)
+    gap_y = half[:, 1] - jnp.abs(ly)
+    gap_z = jnp.abs(height - z)
+    top = (gap_z < gap_x) & (gap_z < gap_y)
+    use_x = gap_x <= gap_y
+    nlx = jnp.where(use_x, jnp.sign(lx), 0.0)
+    nly = jnp.where(use_x, 0.0, jnp.sign(ly))
+    nx = jnp.where(top, 0.0, cs * nlx - sn * nly)
+    ny = jnp.where(top, 0.0, sn * nlx + cs * nly)
+    return jnp.stack([nx, ny, top.astype(jnp.float32)], -1)
+
+
+def _circle_hits(o, zc, d, center, radius, height):
+    """Ray / vertical cylinder intersections; same shapes as `_box_hits`."""
+    m = o[None, :] - center                                              # (K, 2)
+    dx, dy = d[:, 0:1], d[:, 1:2]
+    a = jnp.maximum(dx * dx + dy * dy, _EPS)                             # (P, 1)
+    b = dx * m[:, 0] + dy * m[:, 1]                                      # (P, K) half of the usual b
+    c = m[:, 0] ** 2 + m[:, 1] ** 2 - radius ** 2                        # (K,)
+    disc = b * b - a * c
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    inv_a = 1.0 / a
+    t0 = (-b - sq) * inv_a
+    t1 = (-b + sq) * inv_a
+    zlo, zhi = _z_slab(zc, d[:, 2:3], height[None, :])
+    entry = jnp.maximum(t0, zlo)
+    exit_ = jnp.minimum(t1, zhi)
+    return jnp.where((disc >= 0) & (entry <= exit_) & (entry > 1e-4), entry, _BIG)
+
+
+def _circle_normal(hit, z, center, radius, height):
+    """Outward normal (P, 3) of the cylinder surface at the hit point."""
+    rel = hit - center
+    r = jnp.hypot(rel[:, 0], rel[:, 1])
+    top = jnp.abs(height - z) < jnp.abs(radius - r)
+    inv = 1.0 / jnp.maximum(r, _EPS)
+    return jnp.stack([jnp.where(top, 0.0, rel[:, 0] * inv), jnp.where(top, 0.0, rel[:, 1] * inv),
+                      top.astype(jnp.float32)], -1)
+
+
+def _visible(rel_world, yaw, bound, half_fov, max_range):
+    """Which primitives' bounding circles touch the horizontal field of view (K,) bool."""
+    cs, sn = jnp.cos(yaw), jnp.sin(yaw)
+    fx = cs * rel_world[:, 0] + sn * rel_world[:, 1]
+    fy = -sn * rel_world[:, 0] + cs * rel_world[:, 1]
+    dist = jnp.hypot(fx, fy)
+    ang = jnp.abs(jnp.arctan2(fy, fx)) - jnp.arcsin(jnp.clip(bound / jnp.maximum(dist, _EPS), 0.0, 1.0))
+    return ((dist <= bound) | ((fx > -bound) & (ang < half_fov + 0.05))) & (dist - bound < max_range), dist
+
+
+def render(world, pose, camera: CameraConfig, key=None, config: RenderConfig = RenderConfig()):
+    """Render the robot camera's view of `world` from robot pose `pose`.
+
+    Args:
+      world: a `World` (pedestrians where they are now).
+      pose: (3,) robot pose (x, y, yaw) in the world frame.
+      camera: the camera (static); `default_camera()` is 224 x 224.
+      key: optional PRNG key for the sensor noise (None: no noise).
+      config: renderer settings (static).
+    Returns:
+      (H, W, 3) uint8 RGB.
+    """
+    d_robot, ground_robot, below, half_fov = _ray_table(camera)
+    x, y, yaw = pose[0], pose[1], pose[2]
+    cs, sn = jnp.cos(yaw), jnp.sin(yaw)
+    o = jnp.stack([x + camera.x_m * cs, y + camera.x_m * sn])
+    zc = jnp.float32(camera.height_m)
+    dr = jnp.asarray(d_robot)
+    d = jnp.stack([cs * dr[:, 0] - sn * dr[:, 1], sn * dr[:, 0] + cs * dr[:, 1], dr[:, 2]], -1)   # (P, 3)
+    sun = np.asarray(config.sun, np.float32)
+    sun = jnp.asarray(sun / np.linalg.norm(sun))
+
+    # --- ground by inverse homography, into the raster.
+    g = jnp.asarray(ground_robot)
+    gx = x + cs * g[:, 0] - sn * g[:, 1]
+    gy = y + sn * g[:, 0] + cs * g[:, 1]
+    rows, cols = world.terrain.shape
+    j = jnp.clip(jnp.floor((gx - world.origin[0]) / world.cell_m).astype(jnp.int32), 0, cols - 1)
+    i = jnp.clip(jnp.floor((gy - world.origin[1]) / world.cell_m).astype(jnp.int32), 0, rows - 1)
+    ground_rgb = world.terrain_rgb[i, j].astype(jnp.float32) / 255.0
+    grain = hash_unit(jnp.floor(gx / config.grain_m).astype(jnp.int32), jnp.floor(gy / config.grain_m).astype(jnp.int32),
+                      jnp.zeros_like(i))
+    ground_rgb = ground_rgb * (1.0 + config.grain * grain)[:, None] * (config.ambient + (1 - config.ambient) * sun[2])
+    below = jnp.asarray(below)
+    t_ground = jnp.where(below, -zc / jnp.minimum(d[:, 2], -_EPS), _BIG)
+
+    # --- sky / ceiling.
+    elev = jnp.clip(d[:, 2] / jnp.linalg.norm(d, axis=-1), 0.0, 1.0)
+    s = jnp.sqrt(elev)[:, None]
+    sky = world.sky_rgb[1] * (1 - s) + world.sky_rgb[0] * s
+
+    # --- boxes (opaque and glass), the nearest in view.
+    bound_b = jnp.linalg.norm(world.box_half, axis=-1)
+    vis_b, dist_b = _visible(world.box_center - o, yaw, bound_b, half_fov, config.draw_range_m)
+    vis_b = vis_b & world.box_valid
+    sel_b = _select(jnp.where(vis_b, dist_b, _BIG), config.max_boxes)
+    b_center, b_half, b_yaw, b_height = (world.box_center[sel_b], world.box_half[sel_b], world.box_yaw[sel_b],
+                                         world.box_height[sel_b])
+    tb = _box_hits(o, zc, d, b_center, b_half, b_yaw, b_height)
+    tb = jnp.where(vis_b[sel_b][None, :], tb, _BIG)
+    glass = world.box_glass[sel_b][None, :]
+
+    # --- cylinders and pedestrians, the nearest in view.
+    c_center = jnp.concatenate([world.cyl_center, world.ped_pos])
+    c_radius = jnp.concatenate([world.cyl_radius, world.ped_radius])
+    c_height = jnp.concatenate([world.cyl_height, world.ped_height])
+    c_rgb = jnp.concatenate([world.cyl_rgb, world.ped_rgb])
+    c_tex = jnp.concatenate([world.cyl_texture, jnp.zeros_like(world.ped_radius)])
+    c_ped = jnp.concatenate([jnp.zeros(world.cyl_radius.shape, bool), jnp.ones(world.ped_radius.shape, bool)])
+    c_valid = jnp.concatenate([world.cyl_valid, world.ped_valid])
+    vis_c, dist_c = _visible(c_center - o, yaw, c_radius, half_fov, config.draw_range_m)
+    vis_c = vis_c & c_valid
+    sel_c = _select(jnp.where(vis_c, dist_c, _BIG), config.max_circles)
+    tc = _circle_hits(o, zc, d, c_center[sel_c], c_radius[sel_c], c_height[sel_c])
+    tc = jnp.where(vis_c[sel_c][None, :], tc, _BIG)
+
+    # --- nearest opaque surface.
+    tb_opaque = jnp.where(glass, _BIG, tb)
+    kb = jnp.argmin(tb_opaque, -1)
+    kc = jnp.argmin(tc, -1)
+    t_b = jnp.take_along_axis(tb_opaque, kb[:, None], -1)[:, 0]
+    t_c = jnp.take_along_axis(tc, kc[:, None], -1)[:, 0]
+    hit_b = o[None, :] + t_b[:, None] * d[:, :2]
+    n_b = _box_normal(hit_b, zc + t_b * d[:, 2], b_center[kb], b_half[kb], b_yaw[kb], b_height[kb])
+    hit_c = o[None, :] + t_c[:, None] * d[:, :2]
+    z_c = zc + t_c * d[:, 2]
+    ci = sel_c[kc]
+    n_c = _circle_normal(hit_c, z_c, c_center[ci], c_radius[ci], c_height[ci])
+    shade = lambda n: config.ambient + (1 - config.ambient) * jnp.maximum(n @ sun, 0.0)  # noqa: E731
+
+    rgb_b = world.box_rgb[sel_b][kb] * shade(n_b)[:, None]
+    # Cylinders: bushes get a coarse leafy texture; pedestrians trousers / shirt / head bands.
+    tex = hash_unit(jnp.floor(hit_c[:, 0] / 0.08).astype(jnp.int32), jnp.floor(hit_c[:, 1] / 0.08).astype(jnp.int32),
+                    jnp.floor(z_c / 0.08).astype(jnp.int32))
+    base_c = c_rgb[ci] * (1.0 + c_tex[ci] * tex)[:, None]
+    rel_z = z_c / jnp.maximum(c_height[ci], _EPS)
+    ped_rgb = jnp.where((rel_z > 0.86)[:, None], jnp.array([0.80, 0.64, 0.52]),
+                        jnp.where((rel_z < 0.47)[:, None], c_rgb[ci] * 0.35 + 0.08, c_rgb[ci]))
+    base_c = jnp.where(c_ped[ci][:, None], ped_rgb, base_c)
+    rgb_c = base_c * shade(n_c)[:, None]
+
+    t_obj = jnp.minimum(t_b, t_c)
+    obj_rgb = jnp.where((t_b <= t_c)[:, None], rgb_b, rgb_c)
+    t_near = jnp.minimum(t_obj, t_ground)
+    colour = jnp.where((t_obj < t_ground)[:, None], obj_rgb, jnp.where(below[:, None], ground_rgb, sky))
+
+    # --- glass panes in front of the nearest opaque surface.
+    tg = jnp.where(glass, tb, _BIG)
+    in_front = tg < t_near[:, None]
+    n_panes = jnp.sum(in_front, -1).astype(jnp.float32)
+    keep = (1.0 - config.glass_alpha) ** n_panes
+    tint = jnp.asarray(config.glass_tint, jnp.float32)
+    kg = jnp.argmin(tg, -1)
+    t_g = jnp.take_along_axis(tg, kg[:, None], -1)[:, 0]
+    n_g = _box_normal(o[None, :] + t_g[:, None] * d[:, :2], zc + t_g * d[:, 2], b_center[kg], b_half[kg],
+                      b_yaw[kg], b_height[kg])
+    dn = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+    cos_i = jnp.abs(jnp.sum(dn * n_g, -1))
+    refl_dir = dn - 2.0 * jnp.sum(dn * n_g, -1, keepdims=True) * n_g
+    rs = jnp.sqrt(jnp.clip(refl_dir[:, 2], 0.0, 1.0))[:, None]
+    refl_rgb = world.sky_rgb[1] * (1 - rs) + world.sky_rgb[0] * rs
+    fresnel = 0.08 + config.reflection * (1.0 - cos_i) ** 2
+    glassy = colour * keep[:, None] + tint * (1.0 - keep[:, None])
+    glassy = glassy * (1 - fresnel[:, None]) + refl_rgb * fresnel[:, None]
+    colour = jnp.where((n_panes > 0)[:, None], glassy, colour)
+
+    # --- light level and sensor noise.
+    colour = colour * world.light
+    if key is not None:
+        colour = colour + world.noise * jax.random.normal(key, colour.shape)
+    img = jnp.clip(jnp.round(colour * 255.0), 0, 255).astype(jnp.uint8)
+    return img.reshape(camera.height, camera.width, 3)
