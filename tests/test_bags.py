@@ -122,6 +122,8 @@ def test_cloud_parsing_and_height_band(tmp_path):
     scan = bagio.cloud_to_beams(got, 4, (-0.3, 0.5), range_min=0.3)
     # Beams at -180, -90, 0, 90 deg: back 3 m, right none, front 1 m (ground at 0.5 m out of band).
     np.testing.assert_allclose(scan, [3.0, np.inf, 1.0, 2.0], atol=1e-6)
+    # The fast path used by extraction (band first) agrees.
+    np.testing.assert_array_equal(bagio.cloud_msg_to_beams(msg, 4, (-0.3, 0.5), 0.3), scan)
 
 
 def test_decode_odometry_world_twist_rotated_into_body_frame():

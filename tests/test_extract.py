@@ -275,3 +275,10 @@ def test_extract_bags_rejects_duplicate_names(bags, tmp_path):
     shutil.copy(bags["jackal", 1], tmp_path / "b" / "x.bag")
     with pytest.raises(InputError, match="two bags share"):
         extract_bags([tmp_path / "a" / "x.bag", tmp_path / "b" / "x.bag"], tmp_path / "o", show_progress=False)
+
+
+def test_extract_bench_smoke():
+    from halo_jax.extract_bench import bench_extract
+
+    r = bench_extract(seconds=1.0, repeats=1)
+    assert r["unit"] == "MB/s" and r["value"] > 0 and r["shapes"]["cloud_points"] == 28800

@@ -286,8 +286,8 @@ def laser_to_beams(ranges, angle_min: float, angle_increment: float, range_min: 
 _PF_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
 
 
-def cloud_points(msg, where: str = "PointCloud2") -> np.ndarray:
-    """PointCloud2 -> (N, 3) float64 x, y, z (NaN points removed)."""
+def cloud_columns(msg, where: str = "PointCloud2") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """PointCloud2 -> x, y, z (N,) views into the message data (NaN points included)."""
     names = {f.name: f for f in msg.fields}
     if not all(k in names for k in "xyz"):
         raise InputError(f"{where}: PointCloud2 without x, y, z fields")
@@ -304,11 +304,30 @@ def cloud_points(msg, where: str = "PointCloud2") -> np.ndarray:
     if height * row > data.size or width * step > row:
         raise InputError(f"{where}: PointCloud2 data shorter than height x row_step")
     if width == 0 or height == 0:
-        return np.zeros((0, 3))
-    rows = data[: height * row].reshape(height, row)[:, : width * step]
-    rec = np.ascontiguousarray(rows).reshape(-1).view(dtype)
-    pts = np.stack([rec["x"], rec["y"], rec["z"]], -1).astype(np.float64)
+        empty = np.zeros(0, np.float32)
+        return empty, empty, empty
+    if row == width * step:
+        rec = data[: height * row].view(dtype)
+    else:  # padded rows: drop the padding
+        rec = np.ascontiguousarray(data[: height * row].reshape(height, row)[:, : width * step]).reshape(-1).view(dtype)
+    return rec["x"], rec["y"], rec["z"]
+
+
+def cloud_points(msg, where: str = "PointCloud2") -> np.ndarray:
+    """PointCloud2 -> (N, 3) float64 x, y, z (NaN points removed)."""
+    pts = np.stack(cloud_columns(msg, where), -1).astype(np.float64)
     return pts[np.all(np.isfinite(pts), axis=1)]
+
+
+def cloud_msg_to_beams(msg, beams: int, z_band: tuple[float, float], range_min: float = 0.3,
+                       where: str = "PointCloud2") -> np.ndarray:
+    """`cloud_to_beams` straight from a PointCloud2 message: the height band is applied first,
+    so only the few points in it are converted (NaN points fail the band test)."""
+    x, y, z = cloud_columns(msg, where)
+    keep = (z >= z_band[0]) & (z <= z_band[1])
+    pts = np.stack([x[keep], y[keep], z[keep]], -1)
+    pts = pts[np.isfinite(pts[:, 0]) & np.isfinite(pts[:, 1])]
+    return cloud_to_beams(pts, beams, z_band, range_min)
 
 
 def cloud_to_beams(points: np.ndarray, beams: int, z_band: tuple[float, float],

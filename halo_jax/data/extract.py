@@ -386,9 +386,9 @@ def extract_bag(bag_path, out, config: ExtractConfig = ExtractConfig(), *, robot
                             msg.ranges, msg.angle_min, msg.angle_increment, msg.range_min,
                             msg.range_max, config.scan_beams))
                     else:
-                        pts = bagio.cloud_points(msg, f"{bag_path} {topic}")
-                        scan_rows.append(bagio.cloud_to_beams(pts, config.scan_beams, tmap.points_z_band,
-                                                              config.cloud_range_min_m))
+                        scan_rows.append(bagio.cloud_msg_to_beams(
+                            msg, config.scan_beams, tmap.points_z_band, config.cloud_range_min_m,
+                            where=f"{bag_path} {topic}"))
                 elif topic == joy_topic:
                     st, ax, bt = bagio.decode_joy(msg, rec_ns)
                     joy_t.append(st)
