@@ -14,7 +14,7 @@ import numpy as np
 __all__ = ["synthetic_episode"]
 
 
-def _render(camera, pose, posts) -> np.ndarray:
+def _render(camera, pose, posts, path_xy) -> np.ndarray:
     """(H,W,3) uint8 RGB: sky, a checkered ground (0.5 m tiles) and vertical posts, from `pose`."""
     from halo_jax.geometry import _ground_to_camera, _intrinsics  # same camera model as the overlay
 
@@ -37,7 +37,8 @@ def _render(camera, pose, posts) -> np.ndarray:
     dist = np.hypot(xy[..., 0], xy[..., 1])
     fade = np.clip(1.0 - dist / 25.0, 0.25, 1.0)[..., None]
     ground_rgb = np.where(tile[..., None] > 0, [120, 128, 118], [88, 96, 90]) * fade
-    path = np.abs(wy - 0.6 * np.sin(wx / 4.0)) < 0.9  # a paved path along the S-curve
+    # A paved path along the drive: the path's centre line is the driven (x, y), x increasing.
+    path = np.abs(wy - np.interp(wx, path_xy[:, 0], path_xy[:, 1])) < 0.9
     ground_rgb = np.where(path[..., None], [150, 140, 120] * fade, ground_rgb)
     sky_t = (vv / h)[..., None]
     sky = (1 - sky_t) * np.array([110, 150, 205]) + sky_t * np.array([190, 205, 225])
@@ -75,16 +76,20 @@ def synthetic_episode(path, *, num_frames: int = 40, image_hw=(360, 640), camera
     from halo_jax.geometry import CameraConfig
 
     cam = CameraConfig.preset(camera).resized(int(image_hw[1]), int(image_hw[0]))
-    t = np.arange(num_frames) * dt
+    # Drive on past the last frame so the path ahead of every frame is drawn.
+    n_drive = num_frames + int(math.ceil(30.0 / dt))
+    t = np.arange(n_drive) * dt
     v = 0.9 + 0.3 * np.sin(t / 3.0)
-    omega = 0.35 * np.sin(t / 2.0)
-    pose = np.zeros((num_frames, 3))
-    for i in range(1, num_frames):
+    omega = 0.25 * np.sin(t / 2.5)
+    pose = np.zeros((n_drive, 3))
+    for i in range(1, n_drive):
         x, y, th = pose[i - 1]
         pose[i] = (x + v[i - 1] * math.cos(th) * dt, y + v[i - 1] * math.sin(th) * dt, th + omega[i - 1] * dt)
+    path_xy = np.concatenate([[[-50.0, 0.0]], pose[:, :2], [[pose[-1, 0] + 50.0, pose[-1, 1]]]])
+    t, v, omega, pose = t[:num_frames], v[:num_frames], omega[:num_frames], pose[:num_frames]
     rng = np.random.default_rng(0)
     posts = [(float(x), float(rng.choice([-1, 1]) * rng.uniform(1.5, 3.5))) for x in np.arange(4, 60, 5.0)]
-    images = [_render(cam, pose[i], posts) for i in range(num_frames)]
+    images = [_render(cam, pose[i], posts, path_xy) for i in range(num_frames)]
     return write_episode(path, stamps=1000.0 + t, pose=pose, v=v, omega=omega, images=images,
                          meta={"camera": camera, "robot": camera, "source": "halo_jax.annotate.demo"},
                          overwrite=overwrite)
