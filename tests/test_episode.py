@@ -137,3 +137,21 @@ def test_decode_jpeg_rejects_garbage():
         decode_jpeg(b"not a jpeg", where="here")
     with pytest.raises(InputError):
         decode_jpeg(b"", where="empty")
+
+
+def test_extras_round_trip_and_validation(tmp_path):
+    stamps, pose, v, omega = _arrays(3)
+    axes = np.array([[0.1, 0.2], [np.nan, np.nan], [0.3, 0.4]], np.float32)
+    buttons = np.array([[1], [-1], [0]], np.int32)
+    write_episode(tmp_path / "ep", stamps=stamps, pose=pose, v=v, omega=omega, images=_frames(3),
+                  meta={}, extras={"joy": {"axes": axes, "buttons": buttons}})
+    ep = read_episode(tmp_path / "ep")
+    joy = ep.extra("joy")
+    np.testing.assert_array_equal(joy["axes"], axes)
+    np.testing.assert_array_equal(joy["buttons"], buttons)
+    assert ep.extra("nothing") is None
+    for bad in ({"odometry": {"a": np.zeros(3)}}, {"joy": {"axes": np.zeros(2)}}):
+        with pytest.raises(InputError, match="extras"):
+            write_episode(tmp_path / "ep2", stamps=stamps, pose=pose, v=v, omega=omega,
+                          images=_frames(3), meta={}, extras=bad)
+    assert not (tmp_path / "ep2").exists()
