@@ -282,3 +282,15 @@ def test_extract_bench_smoke():
 
     r = bench_extract(seconds=1.0, repeats=1)
     assert r["unit"] == "MB/s" and r["value"] > 0 and r["shapes"]["cloud_points"] == 28800
+
+
+def test_nonfinite_odometry_messages_are_ignored(tmp_path):
+    d = scand_like_drive(seconds=2.0, image_gap=(9, 9))
+    d["poses"][10] = np.nan
+    d["body_twists"][20, 0] = np.inf
+    bag = write_bag(tmp_path / "nan_Jackal.bag", robot="jackal", **d)
+    res = extract_bag(bag, tmp_path / "out")
+    assert res.odom_invalid == 2 and "2 non-finite odometry" in res.summary_line()
+    ep = read_episode(tmp_path / "out" / res.episodes[0])
+    v, w = true_twist(ep.stamps - DRIVE_EPOCH_S)
+    assert np.max(np.abs(ep.v - v)) < 0.05 and np.max(np.abs(ep.omega - w)) < 0.02

@@ -12,6 +12,8 @@ _EXPORTS = {
     "Episode": "halo_jax.data.episode",
     "read_episode": "halo_jax.data.episode",
     "write_episode": "halo_jax.data.episode",
+    "write_bag": "halo_jax.data.bagwrite",
+    "extract_bag": "halo_jax.data.extract",
     "Answers": "halo_jax.data.answers",
     "read_answers": "halo_jax.data.answers",
     "write_answers": "halo_jax.data.answers",

@@ -103,6 +103,7 @@ class BagResult:
     dropped: dict[str, int] = field(default_factory=dict)
     scan_missing: int = 0
     scan_topic: str | None = None
+    odom_invalid: int = 0  # odometry messages with NaN/inf fields, ignored
     size_bytes: int = 0
     seconds: float = 0.0
     error: str | None = None
@@ -116,8 +117,9 @@ class BagResult:
         drops = ", ".join(f"{n} {why}" for why, n in sorted(self.dropped.items()) if n) or "none"
         scan = (f"; {self.scan_missing} kept frame(s) without a scan within tolerance"
                 if self.scan_topic else "; no scan topic")
+        odo = f"; {self.odom_invalid} non-finite odometry message(s) ignored" if self.odom_invalid else ""
         return (f"{self.bag}: {self.robot}, {len(self.episodes)} episode(s), {self.kept} of "
-                f"{self.frames_in_bag} frames kept; dropped: {drops}{scan}")
+                f"{self.frames_in_bag} frames kept; dropped: {drops}{scan}{odo}")
 
 
 # ------------------------------------------------------------------------------ pure logic
@@ -408,6 +410,8 @@ def extract_bag(bag_path, out, config: ExtractConfig = ExtractConfig(), *, robot
             spill_ids = np.array([k[2] for k in kept], np.int64)
 
             odo_arr = np.array(odo, np.float64).reshape(-1, 6)
+            bad_odo = ~np.all(np.isfinite(odo_arr), axis=1)
+            odo_arr = odo_arr[~bad_odo]  # NaN odometry (some drivers' start-up) is not data
             odom_t, pose, v, omega = sort_unique(odo_arr[:, 0], odo_arr[:, 1:4], odo_arr[:, 4], odo_arr[:, 5])
             f_pose, f_v, f_w, why = interpolate_odometry(frame_t, odom_t, pose, v, omega, config.gap_s)
             for r in why[why != None]:  # noqa: E711 - object array comparison
@@ -448,7 +452,7 @@ def extract_bag(bag_path, out, config: ExtractConfig = ExtractConfig(), *, robot
 
             result = BagResult(bag=str(bag_path), stem=stem, status="done", robot=tmap.robot,
                                frames_in_bag=n_images, dropped=dict(dropped), scan_topic=scan_topic,
-                               size_bytes=info.size_bytes)
+                               size_bytes=info.size_bytes, odom_invalid=int(bad_odo.sum()))
             base_meta = {
                 "source": str(bag_path.resolve()), "source_name": bag_path.name,
                 "ros_version": info.ros_version, "robot": tmap.robot, "camera": tmap.camera,
