@@ -228,3 +228,12 @@ def test_guess_robot():
 def test_drive_epoch_is_float64_exact_enough():
     # Stamps near 1.6e9 s must keep sub-microsecond resolution in float64.
     assert np.spacing(DRIVE_EPOCH_S) < 1e-6
+
+
+def test_ros2_mcap_storage(tmp_path):
+    p = write_scand_like_bag(tmp_path / "m_Spot", robot="spot", ros_version=2, storage="mcap", seconds=1.5)
+    assert next(p.glob("*.mcap"))
+    with bagio.open_bag(p) as bag:
+        assert bag.info.ros_version == 2
+        assert bag.info.topics[SPOT.odom][0] == "nav_msgs/msg/Odometry"
+        assert len(list(bag.messages([SPOT.image]))) == bag.info.topics[SPOT.image][1] > 0
