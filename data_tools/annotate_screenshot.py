@@ -49,6 +49,7 @@ def main(out: str = "docs/img/annotate.png") -> int:
             driver.quit()
             server.shutdown()
             server.server_close()
+            server.session.close()
     print(f"wrote {out}")
     return 0
 

@@ -38,6 +38,7 @@ def env(tmp_path_factory):
         driver.quit()
         server.shutdown()
         server.server_close()
+        server.session.close()
 
 
 def _wait(driver, script, timeout=30.0):

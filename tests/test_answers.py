@@ -305,3 +305,19 @@ def test_questions_order():
 def test_exported_from_data_package():
     import halo_jax.data as data
     assert data.read_answers is read_answers and data.Answers is Answers
+
+
+def test_throttled_compaction_log_is_still_the_truth(tmp_path):
+    s = AnswerStore(tmp_path, 5, compact_interval_s=3600.0)
+    s.set(0, [True] * 5)  # first change compacts (nothing compacted yet)
+    s.set(1, [False] * 5)
+    s.set(2, [True] * 4 + [False])
+    obj = json.loads((tmp_path / ANSWERS_FILE).read_text())
+    assert obj["log_seq"] == 1 and [f["frame"] for f in obj["frames"]] == [0]  # lagging
+    assert read_answers(tmp_path).answered.tolist() == [True, True, True, False, False]  # replayed
+    s.flush()
+    obj = json.loads((tmp_path / ANSWERS_FILE).read_text())
+    assert obj["log_seq"] == 3 and [f["frame"] for f in obj["frames"]] == [0, 1, 2]
+    mtime = (tmp_path / ANSWERS_FILE).stat().st_mtime_ns
+    s.flush()  # nothing new: no rewrite
+    assert (tmp_path / ANSWERS_FILE).stat().st_mtime_ns == mtime

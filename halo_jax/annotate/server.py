@@ -46,6 +46,9 @@ __all__ = ["AnnotationSession", "make_server", "RequestError"]
 
 #: Largest request body accepted (bytes; ours: an answer is ~150 bytes).
 MAX_BODY = 64 * 1024
+#: answers.json is rewritten at most this often while answers arrive, and by a background flush
+#: (s; ours). Every answer is in the fsynced log at once regardless.
+COMPACT_INTERVAL_S = 1.0
 #: Window of the frames-per-minute figure (s; ours).
 RATE_WINDOW_S = 300.0
 
@@ -79,11 +82,26 @@ class AnnotationSession:
             raise InputError(f"{episode_dir}: the episode has no frames")
         self.camera, self.camera_name, self.camera_note = camera_for_episode(
             self.episode.meta, self.episode.image_hw, camera)
-        self.store = AnswerStore(self.episode.path, self.num_frames)
+        self.store = AnswerStore(self.episode.path, self.num_frames, compact_interval_s=COMPACT_INTERVAL_S)
+        self._stop = threading.Event()
+        self._flusher = threading.Thread(target=self._flush_loop, name="answers-flush", daemon=True)
+        self._flusher.start()
         self._project, self._project_actions = make_projector(self.camera)
         self._grid_cache = lru_cache(maxsize=512)(self._grid_uncached)
         self._rate_lock = threading.Lock()
         self._saves: collections.deque = collections.deque()  # (time, frame) of answers saved here
+
+    def _flush_loop(self) -> None:
+        while not self._stop.wait(COMPACT_INTERVAL_S):
+            try:
+                self.store.flush()
+            except Exception:  # noqa: BLE001 - the log already holds every change; retry next tick
+                pass
+
+    def close(self) -> None:
+        """Stop the background flush and bring answers.json up to date."""
+        self._stop.set()
+        self.store.flush()
 
     # -- data
     def _grid_uncached(self, i: int) -> dict:

@@ -70,4 +70,5 @@ def run(args) -> int:
         print("stopped; answers are in", episode_dir / "answers.json")
     finally:
         server.server_close()
+        session.close()
     return 0

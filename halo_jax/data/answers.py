@@ -636,10 +636,23 @@ class AnswerStore:
     stay consistent.
     """
 
-    def __init__(self, episode_dir, num_frames: int, *, source: str = "annotate"):
+    def __init__(self, episode_dir, num_frames: int, *, source: str = "annotate",
+                 compact_interval_s: float = 0.0):
+        """Args:
+          episode_dir: the episode directory.
+          num_frames: T; stored answers with another count are an error.
+          source: recorded in each log entry.
+          compact_interval_s: rewrite answers.json at most this often (s; default 0: after every
+            change). The log is durable either way; a positive value keeps holding a key down
+            cheap on long episodes, and `flush()` (or the next change after the interval)
+            brings answers.json up to date.
+        """
         self.episode_dir = Path(episode_dir)
         self.num_frames = int(num_frames)
         self.source = source
+        self.compact_interval_s = float(compact_interval_s)
+        self._last_compact = -math.inf  # the first change compacts
+        self._dirty = False
         self._lock = threading.Lock()
         with _FileLock(self.episode_dir):
             state, self._seq, self._offset = _load(self.episode_dir, self.num_frames)
@@ -712,10 +725,25 @@ class AnswerStore:
                     f.flush()
                     os.fsync(f.fileno())
                     self._offset = f.tell()
-                obj = answers_to_json(self._state, log_seq=self._seq, log_bytes=self._offset)
-                _atomic_write_text(self.episode_dir / ANSWERS_FILE,
-                                   json.dumps(obj, separators=(",", ":")) + "\n")
+                self._dirty = True
+                if time.monotonic() - self._last_compact >= self.compact_interval_s:
+                    self._compact_locked()
             return self._state.copy()
+
+    def _compact_locked(self) -> None:
+        obj = answers_to_json(self._state, log_seq=self._seq, log_bytes=self._offset)
+        _atomic_write_text(self.episode_dir / ANSWERS_FILE, json.dumps(obj, separators=(",", ":")) + "\n")
+        self._last_compact = time.monotonic()
+        self._dirty = False
+
+    def flush(self) -> None:
+        """Rewrite answers.json now if changes are only in the log."""
+        with self._lock:
+            if not self._dirty:
+                return
+            with _FileLock(self.episode_dir):
+                self._catch_up()
+                self._compact_locked()
 
     def set(self, frame: int, answers, corrective=None) -> Answers:
         """Set one frame's answers (5 bools, or None to clear it) and corrective action."""
