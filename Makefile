@@ -34,5 +34,10 @@ browser-deps:
 test: $(VENV)/.installed-test browser-deps
 	$(PY) -m pytest
 
+# PyTorch-CPU + transformers parity of the DINOv2 loader (heavy; not part of `make test`).
+test-parity: $(VENV)/.installed-test
+	$(PIP) install -q -e '.[test,parity]'
+	$(PY) -m pytest tests/parity
+
 clean:
 	rm -rf $(VENV) results .pytest_cache .hypothesis

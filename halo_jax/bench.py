@@ -14,6 +14,7 @@ from typing import Callable
 
 WORKLOAD_MODULES = [
     "halo_jax.geometry_bench",
+    "halo_jax.encoder_bench",
     "halo_jax.extract_bench",
 ]
 
