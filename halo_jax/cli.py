@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "halo_jax.commands.bench",
     "halo_jax.commands.extract",
     "halo_jax.commands.annotate",
+    "halo_jax.commands.features",
 ]
 
 

@@ -18,6 +18,7 @@ _EXPORTS = {
     "read_answers": "halo_jax.data.answers",
     "write_answers": "halo_jax.data.answers",
     "read_features": "halo_jax.data.features",
+    "write_features": "halo_jax.data.features",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import importlib
 
 _EXPORTS = {
+    "load_encoder": "halo_jax.nn.dinov2",
     "RewardModel": "halo_jax.nn.reward_model",
 }
 

@@ -1,0 +1,139 @@
+"""Frozen image encoders by name. The name is stored with the features and checked by consumers.
+
+| name            | what                                                           | weights           |
+|-----------------|----------------------------------------------------------------|-------------------|
+| `dinov2_vits14` | DINOv2 ViT-S/14 (the paper's encoder) -> (256, 384)           | `.pth`/safetensors |
+| `dinov2_vitb14` | DINOv2 ViT-B/14 -> (256, 768)                                  | `.pth`/safetensors |
+| `dinov2_vitl14` | DINOv2 ViT-L/14 -> (256, 1024)                                 | `.pth`/safetensors |
+| `patchproj`     | cheap built-in: fixed random projection of 14x14 RGB patches  | none (seeded)      |
+
+`patchproj` (ours, for demos and tests where no DINOv2 weights exist) has the output shape of
+ViT-S/14: each 14 x 14 x 3 patch of the ImageNet-normalised image is projected by a fixed
+Gaussian matrix (588 -> 384, seed 0, scaled 1/sqrt(588)), a 2-D sine-cosine position code is
+added (the MAE form: half the channels code the row, half the column), and each token is
+layer-normalised without affine parameters, like DINOv2's normed tokens. It sees colour and
+texture at patch resolution and nothing semantic. Its "weights hash" is the SHA-256 of the
+projection matrix, so a change of the generator is caught like a change of weights.
+
+Every encoder is a callable `encode(images uint8 (B, S, S, 3)) -> (B, N, D) float32` (jitted)
+with attributes `name`, `pos_interp`, `weights_file`, `weights_sha256`, `image_size` and
+`out_shape` (N, D).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from halo_jax.errors import InputError
+
+DINOV2_ENCODERS = {"dinov2_vits14": "vits14", "dinov2_vitb14": "vitb14", "dinov2_vitl14": "vitl14"}
+ENCODER_NAMES = (*DINOV2_ENCODERS, "patchproj")
+
+
+@dataclasses.dataclass(frozen=True)
+class PatchProjConfig:
+    """The built-in `patchproj` encoder (all values ours, chosen to match ViT-S/14's output)."""
+
+    patch_size: int = 14
+    """pixels per patch side (as DINOv2 /14)."""
+    image_size: int = 224
+    """input side in pixels -> (224/14)^2 = 256 tokens."""
+    dim: int = 384
+    """token width (as ViT-S)."""
+    seed: int = 0
+    """seed of the NumPy PCG64 generator drawing the projection."""
+
+
+def sincos_2d(grid: int, dim: int) -> np.ndarray:
+    """(grid*grid, dim) float32 2-D sine-cosine position code (rows in the first half of the channels)."""
+    assert dim % 4 == 0, dim
+    q = dim // 4
+    omega = 1.0 / 10000 ** (np.arange(q, dtype=np.float64) / q)
+    rows, cols = np.meshgrid(np.arange(grid, dtype=np.float64), np.arange(grid, dtype=np.float64), indexing="ij")
+
+    def code(pos):
+        a = pos.reshape(-1)[:, None] * omega[None]
+        return np.concatenate([np.sin(a), np.cos(a)], axis=1)
+
+    return np.concatenate([code(rows), code(cols)], axis=1).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=4)
+def _patchproj_arrays(config: PatchProjConfig) -> tuple[np.ndarray, np.ndarray]:
+    p = config.patch_size
+    rng = np.random.default_rng(config.seed)
+    proj = (rng.standard_normal((p * p * 3, config.dim)) / np.sqrt(p * p * 3)).astype(np.float32)
+    pos = sincos_2d(config.image_size // p, config.dim)
+    return proj, pos
+
+
+@functools.partial(jax.jit, static_argnames=("patch_size",))
+def _patchproj_apply(proj, pos, images, *, patch_size: int):
+    """proj (P*P*3, D), pos (N, D), images uint8 (B, S, S, 3) -> (B, N, D) float32."""
+    from halo_jax.nn.dinov2 import IMAGENET_MEAN, IMAGENET_STD
+
+    b, h, w, _ = images.shape
+    p = patch_size
+    x = images.astype(jnp.float32) * (1.0 / 255.0)
+    x = (x - jnp.asarray(IMAGENET_MEAN, jnp.float32)) / jnp.asarray(IMAGENET_STD, jnp.float32)
+    x = x.reshape(b, h // p, p, w // p, p, 3).transpose(0, 1, 3, 2, 4, 5).reshape(b, (h // p) * (w // p), p * p * 3)
+    t = x @ proj + pos
+    mu = t.mean(-1, keepdims=True)
+    var = ((t - mu) ** 2).mean(-1, keepdims=True)
+    return (t - mu) * jax.lax.rsqrt(var + 1e-6)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class PatchProjEncoder:
+    """The `patchproj` encoder: uint8 (B, 224, 224, 3) -> (B, 256, 384) float32, jitted."""
+
+    config: PatchProjConfig = PatchProjConfig()
+
+    name = "patchproj"
+    pos_interp = "none"
+    weights_file = None
+
+    @property
+    def image_size(self) -> int:
+        return self.config.image_size
+
+    @property
+    def out_shape(self) -> tuple[int, int]:
+        return ((self.config.image_size // self.config.patch_size) ** 2, self.config.dim)
+
+    @functools.cached_property
+    def weights_sha256(self) -> str:
+        return hashlib.sha256(_patchproj_arrays(self.config)[0].tobytes()).hexdigest()
+
+    def __call__(self, images):
+        s = self.config.image_size
+        if images.ndim != 4 or tuple(images.shape[1:]) != (s, s, 3) or images.dtype != np.uint8:
+            raise ValueError(f"images: expected uint8 (B, {s}, {s}, 3), got {images.dtype} {tuple(images.shape)}")
+        proj, pos = _patchproj_arrays(self.config)
+        return _patchproj_apply(proj, pos, images, patch_size=self.config.patch_size)
+
+
+def load(name: str, weights: str | None = None, *, pos_interp: str = "auto"):
+    """The encoder called `name` (see ENCODER_NAMES); DINOv2 encoders need `weights`.
+
+    Raises InputError for an unknown name, missing weights, or weights `load_encoder` rejects.
+    """
+    if name in DINOV2_ENCODERS:
+        if weights is None:
+            raise InputError(f"--weights: encoder {name} needs a weights file (.pth or model.safetensors)")
+        from halo_jax.nn.dinov2 import load_encoder
+
+        return load_encoder(weights, arch=DINOV2_ENCODERS[name], pos_interp=pos_interp)
+    if name == "patchproj":
+        if weights is not None:
+            raise InputError(f"--weights: encoder patchproj has no weights (got {weights})")
+        if pos_interp not in ("auto", "none"):
+            raise InputError(f"--pos-interp: encoder patchproj has no positional grid to resize (got {pos_interp})")
+        return PatchProjEncoder()
+    raise InputError(f"--encoder: unknown encoder {name!r}; available: {', '.join(ENCODER_NAMES)}")
