@@ -1,0 +1,1 @@
+"""The closed-loop benchmark: the paper's Table 1 in the shipped simulator."""
