@@ -227,3 +227,39 @@ def test_cli_bad_input(tmp_path, capsys, case):
     lines = err.strip().splitlines()
     assert len(lines) == 1 and args[1] in lines[0] and "Traceback" not in err
     assert files(ep) == set()
+
+
+def test_sigkilled_process_resumes(tmp_path):
+    """A real `kill -9` of `halo-jax features` mid-run: the rerun finishes with the same numbers."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    ep = make_episode(tmp_path / "ep", t=40, hw=(240, 320))
+    proc = subprocess.Popen([sys.executable, "-m", "halo_jax.cli", "features", str(ep), "--encoder", "patchproj",
+                             "--batch", "1", "--no-progress"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    done = 0
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            done = json.loads((ep / PROGRESS_FILE).read_text())["done"]
+        except (OSError, ValueError, KeyError):
+            done = 0
+        if done >= 3:
+            os.kill(proc.pid, signal.SIGKILL)
+            break
+        time.sleep(0.005)
+    proc.wait()
+    if proc.returncode != -signal.SIGKILL:
+        pytest.skip(f"the run ended before it could be killed (rc {proc.returncode})")
+    assert not (ep / FEATURES_FILE).exists() and not (ep / META_FILE).exists()
+    with pytest.raises(InputError, match="incomplete"):
+        read_features(ep)
+    resumed = Counting(PatchProjEncoder())
+    write_features(ep, resumed, batch=1)
+    assert resumed.calls <= 40 - 3
+    ref = make_episode(tmp_path / "ref", t=40, hw=(240, 320))
+    write_features(ref, PatchProjEncoder(), batch=1)
+    np.testing.assert_array_equal(np.asarray(read_features(ep)[0]), np.asarray(read_features(ref)[0]))
