@@ -161,6 +161,16 @@ class _Builder:
 
     def build(self, *, start, goal, family: str, light=1.0, noise=0.0, sky=None) -> World:
         s = self.shape
+        # Nobody starts on top of the robot: walkers near the start move on along their way.
+        peds = []
+        for p in self.peds:
+            x, y, vx, vy = p[:4]
+            if math.hypot(x - start[0], y - start[1]) < 2.5:
+                sp = math.hypot(vx, vy)
+                ux, uy = (vx / sp, vy / sp) if sp > 1e-6 else (1.0, 0.0)
+                x, y = x + 4.0 * ux, y + 4.0 * uy
+            peds.append((x, y, *p[2:]))
+        self.peds = peds
         nb, nc, npd = len(self.boxes), len(self.cyls), len(self.peds)
         if nb > s.max_boxes or nc > s.max_cylinders or npd > s.max_pedestrians:
             raise ValueError(f"world {family}: {nb} boxes / {nc} cylinders / {npd} pedestrians exceed {s}")
@@ -442,7 +452,7 @@ def _eval_glass_hallway(b: _Builder):
     # Glass partition sticking out into the hallway (the robot must go around it).
     xg = rng.uniform(9.0, 14.0)
     side = rng.choice([-1.0, 1.0])
-    depth = w - 1.6
+    depth = w - rng.uniform(2.0, 2.3)
     yy = south + depth / 2 if side < 0 else north - depth / 2
     b.box(xg, yy, 0.05, depth / 2, 2.2, (170, 200, 210), glass=True)
     b.wall(0.0, south, 0.0, north)
