@@ -76,13 +76,23 @@ class CameraConfig:
             self, fx=self.fx * sx, fy=self.fy * sy, cx=self.cx * sx, cy=self.cy * sy,
             width=int(width), height=int(height))
 
-    def center_cropped(self, size: int) -> "CameraConfig":
-        """Resize the short side to `size`, then crop the centre `size` x `size` (DINOv2's eval transform)."""
-        s = size / min(self.width, self.height)
-        w, h = round(self.width * s), round(self.height * s)
+    def center_cropped(self, size: int, resize: int | None = None) -> "CameraConfig":
+        """The camera of the image after resizing its short side to `resize` (default `size`) and
+        cropping the centre `size` x `size`, with torchvision's rounding (long side truncated,
+        crop offsets rounded), i.e. the geometry of DINOv2's eval transform for resize=256, size=224."""
+        resize = size if resize is None else int(resize)
+        if self.height <= self.width:
+            h, w = resize, int(resize * self.width / self.height)
+        else:
+            h, w = int(resize * self.height / self.width), resize
         scaled = self.resized(w, h)
-        left, top = (w - size) // 2, (h - size) // 2
+        top, left = int(round((h - size) / 2.0)), int(round((w - size) / 2.0))
         return dataclasses.replace(scaled, cx=scaled.cx - left, cy=scaled.cy - top, width=size, height=size)
+
+    def encoder_view(self, size: int = 224, resize: int = 256) -> "CameraConfig":
+        """The camera of the encoder's input: DINOv2's eval transform (resize 256, centre crop 224)
+        applied to this camera's image. Features, masks and simulator renders all use this view."""
+        return self.center_cropped(size, resize)
 
 
 def _ground_to_camera(camera: CameraConfig) -> np.ndarray:

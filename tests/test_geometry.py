@@ -197,3 +197,21 @@ def test_masks_jit_no_retrace():
     rng = np.random.default_rng(2)
     for _ in range(3):
         f(jnp.asarray(rng.uniform(0, 1, (8, 25, 2)), jnp.float32)).block_until_ready()
+
+
+def test_encoder_view_matches_crop_of_resized_image():
+    # Resizing 1280x720 to a 256 short side gives 455x256 (torchvision truncates); the centre
+    # 224 crop starts at column round(231 / 2) = 116 and row 16.
+    view = JACKAL.encoder_view()
+    assert (view.width, view.height) == (224, 224)
+    scaled = JACKAL.resized(455, 256)
+    assert view.cx == pytest.approx(scaled.cx - 116) and view.cy == pytest.approx(scaled.cy - 16)
+    assert view.fx == pytest.approx(640 * 455 / 1280) and view.fy == pytest.approx(637 * 256 / 720)
+    # A ground point projects to the same place in the crop as in the resized image, shifted.
+    H_view = np.asarray(ground_homography(view), np.float64)
+    H_scaled = np.asarray(ground_homography(scaled), np.float64)
+    p = np.array([4.0, 0.5, 1.0])
+    a, b = H_view @ p, H_scaled @ p
+    np.testing.assert_allclose(a[:2] / a[2], b[:2] / b[2] - np.array([116, 16]), atol=1e-3)
+    # Without a separate resize, the short side goes straight to the crop size.
+    assert JACKAL.center_cropped(224).fx == pytest.approx(640 * 398 / 1280)

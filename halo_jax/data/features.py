@@ -83,11 +83,7 @@ def eval_transform(image: np.ndarray, transform: EvalTransform = EvalTransform()
 
 def transformed_camera(camera, transform: EvalTransform = EvalTransform()):
     """The CameraConfig of the encoder's input: `camera` after `eval_transform` of its image."""
-    g = transform.geometry(camera.height, camera.width)
-    rh, rw = g["resized_hw"]
-    scaled = camera.resized(rw, rh)
-    return dataclasses.replace(scaled, cx=scaled.cx - g["crop_left"], cy=scaled.cy - g["crop_top"],
-                               width=transform.crop, height=transform.crop)
+    return camera.center_cropped(transform.crop, resize=transform.resize_short)
 
 
 def _write_json(path: Path, obj: dict) -> None:
