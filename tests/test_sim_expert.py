@@ -1,0 +1,93 @@
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from halo_jax.robots import RobotConfig
+from halo_jax.sim import world as W
+from halo_jax.sim.expert import (cost_to_go, cut_danger_trace, danger_init, expert_init, make_danger_policy,
+                                 make_expert_policy)
+from halo_jax.sim.loop import SimConfig, make_episode
+from halo_jax.sim.oracle import time_to_collision
+
+ROBOT = RobotConfig.jackal()
+
+
+def _dijkstra(cost, goal):
+    """Plain heap Dijkstra with the wavefront's edge weights |d| (c(x) + c(n)) / 2."""
+    import heapq
+
+    h, w = cost.shape
+    dist = np.full((h, w), np.inf)
+    dist[goal] = 0.0
+    heap = [(0.0, goal)]
+    while heap:
+        d, (i, j) = heapq.heappop(heap)
+        if d > dist[i, j]:
+            continue
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                ni, nj = i + di, j + dj
+                if (di or dj) and 0 <= ni < h and 0 <= nj < w:
+                    nd = d + math.hypot(di, dj) * 0.5 * (cost[i, j] + cost[ni, nj])
+                    if nd < dist[ni, nj]:
+                        dist[ni, nj] = nd
+                        heapq.heappush(heap, (nd, (ni, nj)))
+    return dist
+
+
+def test_wavefront_equals_dijkstra():
+    rng = np.random.default_rng(0)
+    cost = rng.uniform(1.0, 5.0, size=(9, 13)).astype(np.float32)
+    cost[3:7, 5] = 500.0  # a wall
+    goal = (2, 10)
+    got = np.asarray(jax.jit(lambda c: cost_to_go(c, jnp.asarray(goal), 500))(jnp.asarray(cost)))
+    np.testing.assert_allclose(got, _dijkstra(cost.astype(np.float64), goal), rtol=1e-5)
+
+
+def test_expert_reaches_the_goal_without_collision_in_every_training_family():
+    seeds = range(4)
+    worlds = [W.make_world(f, s) for f in W.TRAIN_FAMILIES for s in seeds]
+    ws = W.stack_worlds(worlds)
+    cfg = SimConfig(camera=None, max_steps=420)
+    carry = jax.vmap(lambda w: expert_init(w, ROBOT))(ws)
+    episode = jax.jit(jax.vmap(make_episode(make_expert_policy(ROBOT, dt=cfg.dt), cfg)))
+    final, trace, _ = episode(ws, carry, jax.random.split(jax.random.key(0), len(worlds)))
+    reached = np.asarray(final.reached)
+    collided = np.asarray(final.collided)
+    assert reached.all(), [(w_, bool(r)) for w_, r in zip([f"{f}/{s}" for f in W.TRAIN_FAMILIES for s in seeds], reached)]
+    assert not collided.any()
+    # Velocity and acceleration limits hold along every recorded drive.
+    vel = np.asarray(trace.velocity)
+    active = np.asarray(trace.active)
+    assert np.all(vel[..., 0] <= ROBOT.v_max + 1e-5) and np.all(np.abs(vel[..., 1]) <= ROBOT.w_max + 1e-5)
+    dv = np.abs(np.diff(vel[..., 0], axis=1))[active[:, 1:]]
+    assert np.all(dv <= ROBOT.acc_v * cfg.dt + 1e-5)
+    # On the street the expert keeps off the road except on the crosswalk (a little corner cutting allowed).
+    poses = np.asarray(trace.pose)
+    for k, w in enumerate(worlds):
+        if int(w.family) != W.FAMILIES.index("street"):
+            continue
+        p = poses[k][active[k]]
+        cell = float(w.cell_m)
+        t = np.asarray(w.terrain)[(p[:, 1] / cell).astype(int).clip(0, 191), (p[:, 0] / cell).astype(int).clip(0, 191)]
+        assert np.mean(t == W.ROAD) < 0.1
+        assert np.any(t == W.CROSSWALK)
+
+
+def test_danger_run_is_cut_before_the_collision():
+    w = W.make_world("sidewalk", 0)
+    b = W._Builder(W.WorldShape(), np.random.default_rng(0), background=W.SIDEWALK)
+    b.box(9.0, 10.0, 0.3, 1.0, 1.0, (200, 50, 50))
+    w = b.build(start=(3.0, 10.0, 0.0), goal=(20.0, 10.0), family="sidewalk")
+    cfg = SimConfig(camera=None, max_steps=80)
+    carry = danger_init(w, jax.random.key(0), ROBOT)
+    np.testing.assert_allclose(np.asarray(carry.target), [9.0, 10.0])
+    final, trace, _ = jax.jit(make_episode(make_danger_policy(ROBOT), cfg))(w, carry, jax.random.key(1))
+    assert bool(final.collided)  # left alone, the careless driver crashes
+    ttc = jax.vmap(lambda p, a, pp, pv: time_to_collision(w, p, a, pp, pv, ROBOT))(
+        trace.pose, trace.action, trace.ped_pos, trace.ped_vel)
+    n = cut_danger_trace(np.asarray(ttc), np.asarray(trace.active), keep_s=1.0)
+    assert 1 <= n < int(np.asarray(trace.active).sum())
+    assert float(ttc[n - 1]) <= 1.0 and np.all(np.asarray(ttc[: n - 1]) > 1.0)
