@@ -16,6 +16,7 @@ WORKLOAD_MODULES = [
     "halo_jax.geometry_bench",
     "halo_jax.encoder_bench",
     "halo_jax.extract_bench",
+    "halo_jax.sim_bench",
 ]
 
 _WORKLOADS: dict[str, Callable[[], dict]] = {}
