@@ -17,6 +17,7 @@ WORKLOAD_MODULES = [
     "halo_jax.encoder_bench",
     "halo_jax.extract_bench",
     "halo_jax.sim_bench",
+    "halo_jax.planning_bench",
 ]
 
 _WORKLOADS: dict[str, Callable[[], dict]] = {}
