@@ -12,6 +12,7 @@ loop itself need not carry images.
 
 from __future__ import annotations
 
+import functools
 import os
 import tempfile
 from pathlib import Path
@@ -31,6 +32,13 @@ __all__ = ["render_trace", "record_drive", "read_sim_sidecar", "annotate_extract
 EPOCH_S = 1_630_000_000.0
 
 
+@functools.partial(jax.jit, static_argnames=("camera", "config", "noisy"))
+def _render_chunk(world, poses, ped_pos, keys, camera, config, noisy):
+    # The world is an argument (not closed over), so every drive of the same shapes reuses one compile.
+    return jax.vmap(lambda p, pp, k: render(world.replace(ped_pos=pp), p, camera, k if noisy else None, config))(
+        poses, ped_pos, keys)
+
+
 def render_trace(world, poses, ped_pos, camera, key=None, config: RenderConfig = RenderConfig(), chunk: int = 16):
     """Camera frames along a recorded drive.
 
@@ -42,13 +50,12 @@ def render_trace(world, poses, ped_pos, camera, key=None, config: RenderConfig =
     T = poses.shape[0]
     keys = jax.random.split(key if key is not None else jax.random.key(0), T)
     noisy = key is not None
-    fn = jax.jit(jax.vmap(lambda p, pp, k: render(world.replace(ped_pos=pp), p, camera, k if noisy else None, config)))
     out = []
     for s in range(0, T, chunk):
         e = min(T, s + chunk)
         pad = chunk - (e - s)
         idx = jnp.concatenate([jnp.arange(s, e), jnp.full((pad,), e - 1)])  # one compiled shape
-        out.append(np.asarray(fn(poses[idx], ped_pos[idx], keys[idx]))[: e - s])
+        out.append(np.asarray(_render_chunk(world, poses[idx], ped_pos[idx], keys[idx], camera, config, noisy))[: e - s])
     return np.concatenate(out) if out else np.zeros((0, camera.height, camera.width, 3), np.uint8)
 
 
