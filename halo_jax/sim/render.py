@@ -13,8 +13,10 @@ Per pixel (all pixels at once, no loops):
   * lighting: Lambert shading with an ambient term, scaled by the world's light level; low light
     adds Gaussian sensor noise of the world's noise level (when a key is given).
 
-Only the `max_boxes` / `max_circles` nearest primitives inside the field of view are intersected
-(static sizes), which keeps a 224 x 224 frame cheap. Camera pose: the optical centre sits
+The image is cut into vertical strips `strip_px` wide; per strip only the `max_boxes` /
+`max_circles` nearest primitives whose bounding circles overlap the strip's range of ray
+directions are intersected (static sizes, exact unless more than that many overlap one strip),
+which keeps a 224 x 224 frame cheap. Camera pose: the optical centre sits
 `camera.x_m` ahead of the robot origin at `camera.height_m`, pitched down by `camera.pitch_rad`.
 """
 
@@ -41,24 +43,26 @@ class RenderConfig:
     """Renderer settings (all ours).
 
     Attributes:
-      max_boxes: boxes intersected per frame, the nearest in view (default 16).
-      max_circles: cylinders + pedestrians intersected per frame, the nearest in view (default 16).
+      strip_px: width of the vertical image strips primitives are culled per (pixels, default 8).
+      max_boxes: boxes intersected per strip, the nearest overlapping it (default 6).
+      max_circles: cylinders + pedestrians intersected per strip, the nearest overlapping it (default 6).
       draw_range_m: primitives farther than this are not drawn (m, default 30).
       ambient: ambient light fraction (default 0.55).
       sun: direction towards the light, world frame (normalised inside; default (0.4, 0.3, 0.86)).
-      glass_alpha: opacity of one glass pane (default 0.22).
+      glass_alpha: opacity of one glass pane (default 0.3).
       glass_tint: colour a pane mixes in (RGB in [0, 1]; default pale blue-green).
       reflection: strength of a pane's sky reflection at grazing view (default 0.45).
       grain: amplitude of the ground's fine procedural grain (default 0.06).
       grain_m: size of one grain cell (m, default 0.04).
     """
 
-    max_boxes: int = 16
-    max_circles: int = 16
+    strip_px: int = 8
+    max_boxes: int = 6
+    max_circles: int = 6
     draw_range_m: float = 30.0
     ambient: float = 0.55
     sun: tuple[float, float, float] = (0.4, 0.3, 0.86)
-    glass_alpha: float = 0.22
+    glass_alpha: float = 0.3
     glass_tint: tuple[float, float, float] = (0.72, 0.88, 0.9)
     reflection: float = 0.45
     grain: float = 0.06
@@ -110,14 +114,6 @@ def hash_unit(ix, iy, iz):
     h = h * jnp.uint32(0x5BD1E995)
     h = h ^ (h >> 15)
     return (h & jnp.uint32(0xFFFF)).astype(jnp.float32) / 32768.0 - 1.0
-
-
-def _select(score, k):
-    """Indices of the k smallest scores (all indices if k >= n)."""
-    n = score.shape[0]
-    if k >= n:
-        return jnp.arange(n)
-    return jax.lax.top_k(-score, k)[1]
 
 
 def _z_slab(zc, dz, height):
@@ -210,14 +206,47 @@ def _circle_normal(hit, z, center, radius, height):
                       top.astype(jnp.float32)], -1)
 
 
-def _visible(rel_world, yaw, bound, half_fov, max_range):
-    """Which primitives' bounding circles touch the horizontal field of view (K,) bool."""
+@functools.lru_cache(maxsize=32)
+def _strip_table(camera: CameraConfig, strip_px: int):
+    """Pixels grouped in vertical strips: perm (S, Ps) flat pixel indices, inverse (P,) into the
+    strip-major order, and each strip's horizontal ray angle range (S, 2) in the robot frame."""
+    d, _, _, _ = _ray_table(camera)
+    h, w = camera.height, camera.width
+    n = -(-w // strip_px)
+    cols = np.minimum(np.arange(n * strip_px), w - 1).reshape(n, strip_px)          # pad by repeating
+    perm = (np.arange(h)[None, :, None] * w + cols[:, None, :]).reshape(n, -1)     # (S, H * strip)
+    inverse = np.empty(h * w, np.int64)
+    flat = perm.reshape(-1)
+    # First occurrence of each pixel (padding repeats the last column).
+    order = np.arange(flat.size)[::-1]
+    inverse[flat[order]] = order
+    ang = np.arctan2(d[:, 1], np.maximum(d[:, 0], 1e-3))[perm]
+    ranges = np.stack([ang.min(1), ang.max(1)], -1).astype(np.float32)
+    return perm, inverse, ranges
+
+
+def _strip_select(rel_world, yaw, bound, valid, ranges, k, max_range):
+    """Per strip, the k nearest primitives whose bounding circles overlap the strip's angles.
+
+    Returns sel (S, k) int indices and ok (S, k) bool (False for fillers)."""
     cs, sn = jnp.cos(yaw), jnp.sin(yaw)
     fx = cs * rel_world[:, 0] + sn * rel_world[:, 1]
     fy = -sn * rel_world[:, 0] + cs * rel_world[:, 1]
     dist = jnp.hypot(fx, fy)
-    ang = jnp.abs(jnp.arctan2(fy, fx)) - jnp.arcsin(jnp.clip(bound / jnp.maximum(dist, _EPS), 0.0, 1.0))
-    return ((dist <= bound) | ((fx > -bound) & (ang < half_fov + 0.05))) & (dist - bound < max_range), dist
+    theta = jnp.arctan2(fy, fx)
+    half = jnp.arcsin(jnp.clip(bound / jnp.maximum(dist, _EPS), 0.0, 1.0))
+    mid = jnp.asarray(0.5 * (ranges[:, 0] + ranges[:, 1]))
+    hw = jnp.asarray(0.5 * (ranges[:, 1] - ranges[:, 0]))
+    diff = jnp.abs(jnp.mod(theta[None, :] - mid[:, None] + jnp.pi, 2 * jnp.pi) - jnp.pi)
+    overlap = (dist <= bound)[None, :] | (diff <= half[None, :] + hw[:, None] + 0.01)
+    ok = overlap & valid[None, :] & ((dist - bound) < max_range)[None, :]
+    score = jnp.where(ok, dist[None, :], _BIG)
+    n = score.shape[1]
+    if k >= n:
+        sel = jnp.broadcast_to(jnp.arange(n), score.shape)
+    else:
+        sel = jax.lax.top_k(-score, k)[1]
+    return sel, jnp.take_along_axis(ok, sel, axis=1)
 
 
 def render(world, pose, camera: CameraConfig, key=None, config: RenderConfig = RenderConfig()):
@@ -232,18 +261,20 @@ def render(world, pose, camera: CameraConfig, key=None, config: RenderConfig = R
     Returns:
       (H, W, 3) uint8 RGB.
     """
-    d_robot, ground_robot, below, half_fov = _ray_table(camera)
+    d_all, ground_all, below_all, _ = _ray_table(camera)
+    perm, inverse, ranges = _strip_table(camera, config.strip_px)
     x, y, yaw = pose[0], pose[1], pose[2]
     cs, sn = jnp.cos(yaw), jnp.sin(yaw)
     o = jnp.stack([x + camera.x_m * cs, y + camera.x_m * sn])
     zc = jnp.float32(camera.height_m)
-    dr = jnp.asarray(d_robot)
-    d = jnp.stack([cs * dr[:, 0] - sn * dr[:, 1], sn * dr[:, 0] + cs * dr[:, 1], dr[:, 2]], -1)   # (P, 3)
+    dr = jnp.asarray(d_all[perm])                                       # (S, Ps, 3) strip-major
+    d_s = jnp.stack([cs * dr[..., 0] - sn * dr[..., 1], sn * dr[..., 0] + cs * dr[..., 1], dr[..., 2]], -1)
+    d = d_s.reshape(-1, 3)                                              # (S * Ps, 3)
     sun = np.asarray(config.sun, np.float32)
     sun = jnp.asarray(sun / np.linalg.norm(sun))
 
     # --- ground by inverse homography, into the raster.
-    g = jnp.asarray(ground_robot)
+    g = jnp.asarray(ground_all[perm.reshape(-1)])
     gx = x + cs * g[:, 0] - sn * g[:, 1]
     gy = y + sn * g[:, 0] + cs * g[:, 1]
     rows, cols = world.terrain.shape
@@ -253,7 +284,7 @@ def render(world, pose, camera: CameraConfig, key=None, config: RenderConfig = R
     grain = hash_unit(jnp.floor(gx / config.grain_m).astype(jnp.int32), jnp.floor(gy / config.grain_m).astype(jnp.int32),
                       jnp.zeros_like(i))
     ground_rgb = ground_rgb * (1.0 + config.grain * grain)[:, None] * (config.ambient + (1 - config.ambient) * sun[2])
-    below = jnp.asarray(below)
+    below = jnp.asarray(below_all[perm.reshape(-1)])
     t_ground = jnp.where(below, -zc / jnp.minimum(d[:, 2], -_EPS), _BIG)
 
     # --- sky / ceiling.
@@ -261,18 +292,16 @@ def render(world, pose, camera: CameraConfig, key=None, config: RenderConfig = R
     s = jnp.sqrt(elev)[:, None]
     sky = world.sky_rgb[1] * (1 - s) + world.sky_rgb[0] * s
 
-    # --- boxes (opaque and glass), the nearest in view.
+    # --- boxes (opaque and glass): per strip, the nearest overlapping it.
     bound_b = jnp.linalg.norm(world.box_half, axis=-1)
-    vis_b, dist_b = _visible(world.box_center - o, yaw, bound_b, half_fov, config.draw_range_m)
-    vis_b = vis_b & world.box_valid
-    sel_b = _select(jnp.where(vis_b, dist_b, _BIG), config.max_boxes)
-    b_center, b_half, b_yaw, b_height = (world.box_center[sel_b], world.box_half[sel_b], world.box_yaw[sel_b],
-                                         world.box_height[sel_b])
-    tb = _box_hits(o, zc, d, b_center, b_half, b_yaw, b_height)
-    tb = jnp.where(vis_b[sel_b][None, :], tb, _BIG)
-    glass = world.box_glass[sel_b][None, :]
+    sel_b, ok_b = _strip_select(world.box_center - o, yaw, bound_b, world.box_valid, ranges, config.max_boxes,
+                                config.draw_range_m)
+    tb = jax.vmap(lambda ds, sl: _box_hits(o, zc, ds, world.box_center[sl], world.box_half[sl], world.box_yaw[sl],
+                                           world.box_height[sl]))(d_s, sel_b)           # (S, Ps, K)
+    tb = jnp.where(ok_b[:, None, :], tb, _BIG)
+    glass = world.box_glass[sel_b][:, None, :]
 
-    # --- cylinders and pedestrians, the nearest in view.
+    # --- cylinders and pedestrians.
     c_center = jnp.concatenate([world.cyl_center, world.ped_pos])
     c_radius = jnp.concatenate([world.cyl_radius, world.ped_radius])
     c_height = jnp.concatenate([world.cyl_height, world.ped_height])
@@ -280,27 +309,27 @@ def render(world, pose, camera: CameraConfig, key=None, config: RenderConfig = R
     c_tex = jnp.concatenate([world.cyl_texture, jnp.zeros_like(world.ped_radius)])
     c_ped = jnp.concatenate([jnp.zeros(world.cyl_radius.shape, bool), jnp.ones(world.ped_radius.shape, bool)])
     c_valid = jnp.concatenate([world.cyl_valid, world.ped_valid])
-    vis_c, dist_c = _visible(c_center - o, yaw, c_radius, half_fov, config.draw_range_m)
-    vis_c = vis_c & c_valid
-    sel_c = _select(jnp.where(vis_c, dist_c, _BIG), config.max_circles)
-    tc = _circle_hits(o, zc, d, c_center[sel_c], c_radius[sel_c], c_height[sel_c])
-    tc = jnp.where(vis_c[sel_c][None, :], tc, _BIG)
+    sel_c, ok_c = _strip_select(c_center - o, yaw, c_radius, c_valid, ranges, config.max_circles, config.draw_range_m)
+    tc = jax.vmap(lambda ds, sl: _circle_hits(o, zc, ds, c_center[sl], c_radius[sl], c_height[sl]))(d_s, sel_c)
+    tc = jnp.where(ok_c[:, None, :], tc, _BIG)
+
+    def nearest(t, sel):
+        k = jnp.argmin(t, -1)                                            # (S, Ps)
+        return (jnp.take_along_axis(t, k[..., None], -1)[..., 0].reshape(-1),
+                jnp.take_along_axis(sel, k, axis=1).reshape(-1))
 
     # --- nearest opaque surface.
-    tb_opaque = jnp.where(glass, _BIG, tb)
-    kb = jnp.argmin(tb_opaque, -1)
-    kc = jnp.argmin(tc, -1)
-    t_b = jnp.take_along_axis(tb_opaque, kb[:, None], -1)[:, 0]
-    t_c = jnp.take_along_axis(tc, kc[:, None], -1)[:, 0]
+    t_b, bi = nearest(jnp.where(glass, _BIG, tb), sel_b)
+    t_c, ci = nearest(tc, sel_c)
     hit_b = o[None, :] + t_b[:, None] * d[:, :2]
-    n_b = _box_normal(hit_b, zc + t_b * d[:, 2], b_center[kb], b_half[kb], b_yaw[kb], b_height[kb])
+    n_b = _box_normal(hit_b, zc + t_b * d[:, 2], world.box_center[bi], world.box_half[bi], world.box_yaw[bi],
+                      world.box_height[bi])
     hit_c = o[None, :] + t_c[:, None] * d[:, :2]
     z_c = zc + t_c * d[:, 2]
-    ci = sel_c[kc]
     n_c = _circle_normal(hit_c, z_c, c_center[ci], c_radius[ci], c_height[ci])
     shade = lambda n: config.ambient + (1 - config.ambient) * jnp.maximum(n @ sun, 0.0)  # noqa: E731
 
-    rgb_b = world.box_rgb[sel_b][kb] * shade(n_b)[:, None]
+    rgb_b = world.box_rgb[bi] * shade(n_b)[:, None]
     # Cylinders: bushes get a coarse leafy texture; pedestrians trousers / shirt / head bands.
     tex = hash_unit(jnp.floor(hit_c[:, 0] / 0.08).astype(jnp.int32), jnp.floor(hit_c[:, 1] / 0.08).astype(jnp.int32),
                     jnp.floor(z_c / 0.08).astype(jnp.int32))
@@ -318,14 +347,12 @@ def render(world, pose, camera: CameraConfig, key=None, config: RenderConfig = R
 
     # --- glass panes in front of the nearest opaque surface.
     tg = jnp.where(glass, tb, _BIG)
-    in_front = tg < t_near[:, None]
-    n_panes = jnp.sum(in_front, -1).astype(jnp.float32)
+    n_panes = jnp.sum(tg < t_near.reshape(tg.shape[:2])[..., None], -1).reshape(-1).astype(jnp.float32)
     keep = (1.0 - config.glass_alpha) ** n_panes
     tint = jnp.asarray(config.glass_tint, jnp.float32)
-    kg = jnp.argmin(tg, -1)
-    t_g = jnp.take_along_axis(tg, kg[:, None], -1)[:, 0]
-    n_g = _box_normal(o[None, :] + t_g[:, None] * d[:, :2], zc + t_g * d[:, 2], b_center[kg], b_half[kg],
-                      b_yaw[kg], b_height[kg])
+    t_g, gi = nearest(tg, sel_b)
+    n_g = _box_normal(o[None, :] + t_g[:, None] * d[:, :2], zc + t_g * d[:, 2], world.box_center[gi],
+                      world.box_half[gi], world.box_yaw[gi], world.box_height[gi])
     dn = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
     cos_i = jnp.abs(jnp.sum(dn * n_g, -1))
     refl_dir = dn - 2.0 * jnp.sum(dn * n_g, -1, keepdims=True) * n_g
@@ -336,8 +363,8 @@ def render(world, pose, camera: CameraConfig, key=None, config: RenderConfig = R
     glassy = glassy * (1 - fresnel[:, None]) + refl_rgb * fresnel[:, None]
     colour = jnp.where((n_panes > 0)[:, None], glassy, colour)
 
-    # --- light level and sensor noise.
-    colour = colour * world.light
+    # --- back to image order, light level and sensor noise.
+    colour = colour[jnp.asarray(inverse)] * world.light
     if key is not None:
         colour = colour + world.noise * jax.random.normal(key, colour.shape)
     img = jnp.clip(jnp.round(colour * 255.0), 0, 255).astype(jnp.uint8)
