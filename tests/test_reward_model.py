@@ -1,0 +1,132 @@
+"""RewardModel: shapes, the appendix's mask CNN, the aggregation against a NumPy loop, masks in-graph."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from halo_jax.geometry import CameraConfig, trajectory_masks
+from halo_jax.nn.reward_model import MaskCNN, RewardModel, RewardModelConfig, aggregate, model_camera
+
+TINY = RewardModelConfig(d_model=32, num_heads=2, num_layers=1, mlp_dim=64, head_hidden=(16, 16))
+
+
+def test_default_config_is_the_papers():
+    c = RewardModelConfig()
+    assert (c.num_patches, c.feature_dim, c.d_model, c.num_layers, c.num_heads) == (256, 384, 384, 2, 6)
+    assert c.head_hidden == (256, 256) and c.head_dropout == 0.1 and c.mask_hw == (32, 32)
+    assert c.horizon_s == 3.0 and c.cnn_channels == (4, 8, 4)
+    with pytest.raises(ValueError):
+        RewardModelConfig(mask_hw=(16, 16))  # pools to 64 weights, not 256
+    with pytest.raises(ValueError):
+        RewardModelConfig(d_model=32, num_heads=6)
+
+
+def test_full_model_param_shapes_and_output():
+    model = RewardModel()
+    f = jnp.zeros((2, 256, 384), jnp.float16)
+    a = jnp.tile(jnp.array([0.8, 0.1]), (2, 25, 1))
+    shapes = jax.tree.map(lambda x: x.shape, jax.eval_shape(model.init, jax.random.key(0), f, a))["params"]
+    # Appendix CNN: Conv(1->4), Conv(4->8), Conv(8->4), Conv(4->1), all 3x3.
+    cnn = shapes["mask_cnn"]
+    assert cnn["conv1"]["kernel"] == (3, 3, 1, 4) and cnn["conv2"]["kernel"] == (3, 3, 4, 8)
+    assert cnn["conv3"]["kernel"] == (3, 3, 8, 4) and cnn["conv4"]["kernel"] == (3, 3, 4, 1)
+    # Head 384 -> 256 -> 256 -> 1, two Transformer layers with a fused qkv, no input projection.
+    assert shapes["head_0"]["kernel"] == (384, 256) and shapes["head_1"]["kernel"] == (256, 256)
+    assert shapes["head_out"]["kernel"] == (256, 1)
+    assert shapes["layer_0"]["qkv"]["kernel"] == (384, 1152) and "layer_1" in shapes and "layer_2" not in shapes
+    assert "input_proj" not in shapes
+    out = jax.eval_shape(lambda p: model.apply(p, f, a), jax.eval_shape(model.init, jax.random.key(0), f, a))
+    assert out.shape == (2, 25) and out.dtype == jnp.float32
+
+
+def test_mask_cnn_shapes_and_range():
+    cnn = MaskCNN()
+    m = (jax.random.uniform(jax.random.key(1), (3, 32, 32)) > 0.5).astype(jnp.float32)
+    p = cnn.init(jax.random.key(0), m)
+    w = cnn.apply(p, m)
+    assert w.shape == (3, 16, 16)
+    assert bool(jnp.all((w > 0) & (w < 1)))
+
+
+def _numpy_cnn(params, m):
+    """Loop reference of the appendix CNN for one (32, 32) mask (cross-correlation, zero pad 1)."""
+    def conv(x, k, b):
+        h, w, ci = x.shape
+        xp = np.pad(x, ((1, 1), (1, 1), (0, 0)))
+        out = np.zeros((h, w, k.shape[3]))
+        for i in range(h):
+            for j in range(w):
+                out[i, j] = np.tensordot(xp[i:i + 3, j:j + 3, :], k, axes=([0, 1, 2], [0, 1, 2])) + b
+        return out
+
+    p = jax.tree.map(np.asarray, params["params"])
+    x = m[..., None].astype(np.float64)
+    x = np.maximum(conv(x, p["conv1"]["kernel"], p["conv1"]["bias"]), 0)
+    x = x.reshape(16, 2, 16, 2, -1).max(axis=(1, 3))
+    x = np.maximum(conv(x, p["conv2"]["kernel"], p["conv2"]["bias"]), 0)
+    x = conv(x, p["conv3"]["kernel"], p["conv3"]["bias"])
+    x = conv(x, p["conv4"]["kernel"], p["conv4"]["bias"])
+    return 1 / (1 + np.exp(-x[..., 0]))
+
+
+def test_mask_cnn_matches_numpy_loop():
+    cnn = MaskCNN()
+    m = np.asarray(trajectory_masks(jnp.array([[0.9, 0.3]]), model_camera(RewardModelConfig())))
+    p = cnn.init(jax.random.key(2), jnp.asarray(m))
+    got = np.asarray(cnn.apply(p, jnp.asarray(m)))[0]
+    np.testing.assert_allclose(got, _numpy_cnn(p, m[0]), atol=1e-5)
+
+
+def test_aggregation_matches_numpy_loop():
+    rng = np.random.default_rng(0)
+    w = rng.uniform(0, 1, (2, 3, 5)).astype(np.float32)
+    w[1, 2] = 0.0  # an all-zero weight map: eps keeps it finite (f = 0)
+    f = rng.normal(size=(2, 5, 4)).astype(np.float32)
+    got = np.asarray(aggregate(jnp.asarray(w), jnp.asarray(f), 1e-6))
+    ref = np.zeros((2, 3, 4))
+    for b in range(2):
+        for a in range(3):
+            num = np.zeros(4)
+            den = 0.0
+            for p in range(5):
+                num += w[b, a, p] * f[b, p]
+                den += w[b, a, p]
+            ref[b, a] = num / (den + 1e-6)
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-6)
+
+
+def test_transformer_shared_across_actions_and_masks_in_graph():
+    """Rewards of one action don't depend on the other actions in the set; they change with the
+    action only through its trajectory mask (two actions with the same mask score the same)."""
+    model = RewardModel(TINY)
+    f = jax.random.normal(jax.random.key(3), (1, 256, 384))
+    acts = jnp.array([[[0.8, 0.0], [0.8, 0.5], [1.2, -0.4]]])
+    p = model.init(jax.random.key(0), f, acts)
+    r_all = model.apply(p, f, acts)
+    r_one = model.apply(p, f, acts[:, 1:2])
+    np.testing.assert_allclose(np.asarray(r_all[:, 1]), np.asarray(r_one[:, 0]), rtol=1e-5, atol=1e-6)
+    # v = 0 and a reversed action both leave an empty mask in front of the camera: same reward.
+    still = model.apply(p, f, jnp.array([[[0.0, 0.3], [0.0, -0.7]]]))
+    assert float(still[0, 0]) == pytest.approx(float(still[0, 1]), abs=1e-6)
+    assert abs(float(r_all[0, 0] - r_all[0, 1])) > 1e-6
+
+
+def test_model_camera_is_the_encoders_view():
+    cam = model_camera(RewardModelConfig())
+    expect = CameraConfig.scand_jackal().center_cropped(224, resize=256)
+    assert cam == expect and (cam.width, cam.height) == (224, 224)
+
+
+def test_dropout_train_vs_eval():
+    model = RewardModel(TINY)
+    f = jax.random.normal(jax.random.key(3), (2, 256, 384))
+    a = jnp.tile(jnp.array([0.8, 0.1]), (2, 4, 1))
+    p = model.init(jax.random.key(0), f, a)
+    e1 = model.apply(p, f, a)
+    e2 = model.apply(p, f, a)
+    t1 = model.apply(p, f, a, train=True, rngs={"dropout": jax.random.key(1, impl="rbg")})
+    np.testing.assert_array_equal(np.asarray(e1), np.asarray(e2))
+    assert not np.allclose(np.asarray(e1), np.asarray(t1))
+    g = jax.grad(lambda p: model.apply(p, f, a, train=True, rngs={"dropout": jax.random.key(1)}).sum())(p)
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(g))
