@@ -23,6 +23,7 @@ annotator saw it and kept the answers), as in the paper's tool.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -169,6 +170,11 @@ def trace_answers(world, poses, actions, ped_pos, ped_vel, robot: RobotConfig, c
     return jax.vmap(lambda p, a, pp, pv: frame_answers(world, p, a, pp, pv, robot, config))(poses, actions, ped_pos, ped_vel)
 
 
+@functools.partial(jax.jit, static_argnames=("robot", "config"))
+def _trace_answers_jit(world, poses, actions, ped_pos, ped_vel, robot, config):
+    return trace_answers(world, poses, actions, ped_pos, ped_vel, robot, config)
+
+
 def hold_answers(raw: np.ndarray, corrective: np.ndarray, min_hold_frames: int = 3):
     """Reuse answers across frames like a person does (host NumPy).
 
@@ -214,10 +220,19 @@ def annotate_episode(episode_dir, world, poses, actions, ped_pos, ped_vel, robot
     """
     from halo_jax.data.answers import Answers, write_answers
 
-    raw, corrective, _ = jax.jit(lambda *a: trace_answers(*a, robot, config))(
-        world, jnp.asarray(poses, jnp.float32), jnp.asarray(actions, jnp.float32),
-        jnp.asarray(ped_pos, jnp.float32), jnp.asarray(ped_vel, jnp.float32))
-    held, corr, _ = hold_answers(np.asarray(raw), np.asarray(corrective), config.min_hold_frames)
+    # Frames are padded (last frame repeated) to a multiple of 64 so episodes of similar length
+    # share one compiled program; the padding is cut off again.
+    n = len(poses)
+    pad = (-n) % 64
+
+    def padded(x):
+        x = np.asarray(x, np.float32)
+        return jnp.asarray(np.concatenate([x, np.repeat(x[-1:], pad, 0)]) if pad and n else x)
+
+    raw, corrective, _ = _trace_answers_jit(world, padded(poses), padded(actions), padded(ped_pos), padded(ped_vel),
+                                            robot, config)
+    raw, corrective = np.asarray(raw)[:n], np.asarray(corrective)[:n]
+    held, corr, _ = hold_answers(raw, corrective, config.min_hold_frames)
     ans = Answers(answered=np.ones(len(held), bool), answers=held, corrective=corr.astype(np.float32))
     write_answers(episode_dir, ans)
     return ans
