@@ -1,0 +1,36 @@
+"""Offline RL on the learned reward: transitions and relabelling, IQL, TD3-BC, the training loop.
+
+Names are exported lazily so importing `halo_jax.rl` stays cheap.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    "TransitionConfig": "halo_jax.rl.transitions",
+    "RewardConfig": "halo_jax.rl.transitions",
+    "Transitions": "halo_jax.rl.transitions",
+    "OfflineData": "halo_jax.rl.transitions",
+    "build_offline_data": "halo_jax.rl.transitions",
+    "load_offline_data": "halo_jax.rl.transitions",
+    "IQLConfig": "halo_jax.rl.iql",
+    "IQLAgent": "halo_jax.rl.iql",
+    "init_iql": "halo_jax.rl.iql",
+    "iql_update": "halo_jax.rl.iql",
+    "TD3BCConfig": "halo_jax.rl.td3bc",
+    "TD3BCAgent": "halo_jax.rl.td3bc",
+    "init_td3bc": "halo_jax.rl.td3bc",
+    "td3bc_update": "halo_jax.rl.td3bc",
+    "Networks": "halo_jax.rl.common",
+    "TrainConfig": "halo_jax.rl.train",
+    "fit": "halo_jax.rl.train",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'halo_jax.rl' has no attribute {name!r}")

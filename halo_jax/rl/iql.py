@@ -1,0 +1,181 @@
+"""Implicit Q-Learning (Kostrikov et al. 2021), CORL's `iql.py` as small pure losses.
+
+One update, in CORL's order and with CORL's data dependencies:
+  next_v = V(s', g')                                   (before the V step)
+  V step:     L_V = E[ |tau - 1(u < 0)| u^2 ],  u = min_i Q_target_i(s, g, a) - V(s, g)
+  Q step:     L_Q = mean_i E[ (Q_i(s, g, a) - (r + gamma (1 - done) next_v))^2 ]
+  actor step: L_pi = E[ min(exp(beta u), 100) * -log pi(a | s, g) ]   (u from before the V step)
+  target:     Q_target <- (1 - tau) Q_target + tau Q
+Each loss reads only parameters from before the update, so the three gradients are taken from
+the same old parameters and applied together: exactly CORL's sequential result.
+
+With grid augmentation the Q loss is averaged over the G grid actions of every frame (their own
+rewards, the recorded s'); V and the actor read the recorded action only.
+
+Cost notes (the Q networks dominate; see docs/rl.md for the measured effect of each):
+- the twin critics are one `jax.vmap` over stacked parameters (one batched call, not two);
+- the trajectory masks are computed once per batch and shared by the online and target twins;
+- per frame the Transformer runs once and is shared by all A actions (the grid's 25).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+from typing import Any
+
+import flax.struct as struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from halo_jax.nn.policy import action_masks, gaussian_log_prob, init_twin, twin_q
+from halo_jax.rl.common import Networks, batch_actions, dummy_batch, soft_update
+
+__all__ = ["IQLConfig", "IQLAgent", "expectile_loss", "value_loss", "critic_loss", "actor_loss",
+           "init_iql", "iql_update", "iql_update_k"]
+
+
+@dataclasses.dataclass(frozen=True)
+class IQLConfig:
+    """IQL hyperparameters (CORL's defaults for every field unless noted).
+
+    Attributes:
+      expectile: tau of the expectile regression of V (CORL/IQL: 0.7).
+      beta: inverse temperature of the advantage weights (CORL: 3.0).
+      discount: gamma (CORL: 0.99).
+      tau: target-network Polyak rate (CORL: 0.005).
+      exp_adv_max: clamp of exp(beta A) (CORL: 100).
+      actor_lr, value_lr, critic_lr: Adam learning rates (CORL: 3e-4 each).
+      max_steps: length of the actor's cosine schedule (updates; CORL: max_timesteps, 1e6;
+        the trainer sets it to the run's number of updates).
+      num_critics: twin critics (CORL: 2).
+    """
+
+    expectile: float = 0.7
+    beta: float = 3.0
+    discount: float = 0.99
+    tau: float = 0.005
+    exp_adv_max: float = 100.0
+    actor_lr: float = 3e-4
+    value_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    max_steps: int = 1_000_000
+    num_critics: int = 2
+
+    def optimizers(self):
+        """(actor, value, critic) optax transformations; the actor's learning rate follows
+        CORL's CosineAnnealingLR(T_max = max_steps)."""
+        actor = optax.adam(optax.cosine_decay_schedule(self.actor_lr, self.max_steps))
+        return actor, optax.adam(self.value_lr), optax.adam(self.critic_lr)
+
+
+class IQLAgent(struct.PyTreeNode):
+    """All IQL state as one pytree: parameters, target critics, optimiser states, update count."""
+
+    actor: Any
+    value: Any
+    critic: Any  # (num_critics, ...) stacked
+    target_critic: Any
+    actor_opt: Any
+    value_opt: Any
+    critic_opt: Any
+    step: jnp.ndarray
+    config: IQLConfig = struct.field(pytree_node=False, default=IQLConfig())
+    nets: Networks = struct.field(pytree_node=False, default=Networks())
+
+
+def expectile_loss(diff, expectile: float):
+    """Elementwise |expectile - 1(diff < 0)| diff^2 (CORL's asymmetric_l2_loss before the mean)."""
+    weight = jnp.where(diff < 0, 1.0 - expectile, expectile)
+    return weight * diff * diff
+
+
+def value_loss(value_params, nets: Networks, batch: dict, target_q, expectile: float):
+    """V's expectile regression on min_i Q_target_i(s, a): -> (loss, (info, advantage (B,)))."""
+    v = nets.value.apply(value_params, batch["features"], batch["goal"])
+    adv = target_q - v
+    loss = jnp.mean(expectile_loss(adv, expectile))
+    info = {"value/loss": loss, "value/v_mean": jnp.mean(v), "value/v_min": jnp.min(v), "value/v_max": jnp.max(v)}
+    return loss, (info, adv)
+
+
+def critic_loss(critic_params, nets: Networks, batch: dict, next_v, discount: float, masks=None):
+    """Twin Q regression on r + gamma (1 - done) V(s'), averaged over critics (and grid actions)."""
+    actions, rewards, _ = batch_actions(batch)
+    targets = rewards + discount * (1.0 - batch["done"])[:, None] * next_v[:, None]  # (B, A)
+    qs = twin_q(nets.q, critic_params, batch["features"], batch["goal"], actions, masks)  # (n, B, A)
+    loss = jnp.mean((qs - jax.lax.stop_gradient(targets)[None]) ** 2)
+    info = {"critic/loss": loss, "critic/q_mean": jnp.mean(qs), "critic/q_min": jnp.min(qs),
+            "critic/q_max": jnp.max(qs), "critic/target_mean": jnp.mean(targets)}
+    return loss, info
+
+
+def actor_loss(actor_params, nets: Networks, batch: dict, adv, beta: float, exp_adv_max: float):
+    """Advantage-weighted regression: E[min(exp(beta A), max) * -log pi(a | s)] -> (loss, info)."""
+    exp_adv = jnp.minimum(jnp.exp(beta * jax.lax.stop_gradient(adv)), exp_adv_max)
+    mean, log_std = nets.policy.apply(actor_params, batch["features"], batch["goal"])
+    nll = -gaussian_log_prob(mean, log_std, batch["action"])
+    loss = jnp.mean(exp_adv * nll)
+    info = {"actor/loss": loss, "actor/adv_mean": jnp.mean(adv), "actor/adv_std": jnp.std(adv),
+            "actor/exp_adv_mean": jnp.mean(exp_adv), "actor/nll": jnp.mean(nll),
+            "actor/log_std": jnp.mean(log_std), "actor/mse": jnp.mean((mean - batch["action"]) ** 2)}
+    return loss, info
+
+
+@partial(jax.jit, static_argnames=("config", "nets", "grid"))
+def init_iql(key, config: IQLConfig = IQLConfig(), nets: Networks = Networks(), grid: int = 0) -> IQLAgent:
+    """Fresh agent: independent initialisations of the actor, V and each critic; targets = critics."""
+    b = dummy_batch(nets.config, 1, grid)
+    ka, kv, kq = jax.random.split(key, 3)
+    actions, _, _ = batch_actions(b)
+    actor = nets.policy.init(ka, b["features"], b["goal"])
+    value = nets.value.init(kv, b["features"], b["goal"])
+    critic = init_twin(kq, nets.q, b["features"], b["goal"], actions, config.num_critics)
+    opt_a, opt_v, opt_q = config.optimizers()
+    return IQLAgent(actor=actor, value=value, critic=critic, target_critic=critic,
+                    actor_opt=opt_a.init(actor), value_opt=opt_v.init(value), critic_opt=opt_q.init(critic),
+                    step=jnp.zeros((), jnp.int32), config=config, nets=nets)
+
+
+def iql_update(agent: IQLAgent, batch: dict):
+    """One IQL update: (agent, batch) -> (agent, info of scalars). Pure; jit it (or scan it)."""
+    c, nets = agent.config, agent.nets
+    opt_a, opt_v, opt_q = c.optimizers()
+    actions, _, ref = batch_actions(batch)
+    masks = action_masks(actions, nets.config, nets.camera)  # once per batch, shared below
+    target_qs = twin_q(nets.q, agent.target_critic, batch["features"], batch["goal"],
+                       actions[:, ref:ref + 1], masks[:, ref:ref + 1])[..., 0]
+    target_q = jax.lax.stop_gradient(jnp.min(target_qs, axis=0))
+    next_v = jax.lax.stop_gradient(nets.value.apply(agent.value, batch["next_features"], batch["next_goal"]))
+
+    (_, (v_info, adv)), v_grad = jax.value_and_grad(value_loss, has_aux=True)(
+        agent.value, nets, batch, target_q, c.expectile)
+    (_, q_info), q_grad = jax.value_and_grad(critic_loss, has_aux=True)(
+        agent.critic, nets, batch, next_v, c.discount, masks)
+    (_, a_info), a_grad = jax.value_and_grad(actor_loss, has_aux=True)(
+        agent.actor, nets, batch, adv, c.beta, c.exp_adv_max)
+
+    upd, value_opt = opt_v.update(v_grad, agent.value_opt, agent.value)
+    value = optax.apply_updates(agent.value, upd)
+    upd, critic_opt = opt_q.update(q_grad, agent.critic_opt, agent.critic)
+    critic = optax.apply_updates(agent.critic, upd)
+    upd, actor_opt = opt_a.update(a_grad, agent.actor_opt, agent.actor)
+    actor = optax.apply_updates(agent.actor, upd)
+    target = soft_update(agent.target_critic, critic, c.tau)
+
+    info = {**v_info, **q_info, **a_info, "critic/target_q_mean": jnp.mean(target_q),
+            "actor/lr": optax.cosine_decay_schedule(c.actor_lr, c.max_steps)(agent.step)}
+    agent = agent.replace(actor=actor, value=value, critic=critic, target_critic=target, actor_opt=actor_opt,
+                          value_opt=value_opt, critic_opt=critic_opt, step=agent.step + 1)
+    return agent, info
+
+
+def iql_update_k(agent: IQLAgent, data: dict, bank, key, *, k: int, batch_size: int):
+    """K updates in one `lax.scan`, sampling each batch in-graph: -> (agent, info stacked (K,))."""
+    from halo_jax.rl.common import sample_batch
+
+    def body(agent, kk):
+        return iql_update(agent, sample_batch(data, bank, kk, batch_size))
+
+    return jax.lax.scan(body, agent, jax.random.split(key, k))
