@@ -77,8 +77,8 @@ def test_expert_reaches_the_goal_without_collision_in_every_training_family():
 
 
 def test_danger_run_is_cut_before_the_collision():
-    w = W.make_world("sidewalk", 0)
-    b = W._Builder(W.WorldShape(), np.random.default_rng(0), background=W.SIDEWALK)
+    b = W._Builder(W.WorldShape(raster_hw=(64, 96), cell_m=0.25, max_boxes=2, max_cylinders=2, max_pedestrians=2),
+                   np.random.default_rng(0), background=W.SIDEWALK)
     b.box(9.0, 10.0, 0.3, 1.0, 1.0, (200, 50, 50))
     w = b.build(start=(3.0, 10.0, 0.0), goal=(20.0, 10.0), family="sidewalk")
     cfg = SimConfig(camera=None, max_steps=80)
@@ -86,7 +86,7 @@ def test_danger_run_is_cut_before_the_collision():
     np.testing.assert_allclose(np.asarray(carry.target), [9.0, 10.0])
     final, trace, _ = jax.jit(make_episode(make_danger_policy(ROBOT), cfg))(w, carry, jax.random.key(1))
     assert bool(final.collided)  # left alone, the careless driver crashes
-    ttc = jax.vmap(lambda p, a, pp, pv: time_to_collision(w, p, a, pp, pv, ROBOT))(
+    ttc = jax.jit(jax.vmap(lambda p, a, pp, pv: time_to_collision(w, p, a, pp, pv, ROBOT)))(
         trace.pose, trace.action, trace.ped_pos, trace.ped_vel)
     n = cut_danger_trace(np.asarray(ttc), np.asarray(trace.active), keep_s=1.0)
     assert 1 <= n < int(np.asarray(trace.active).sum())

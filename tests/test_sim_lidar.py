@@ -23,7 +23,8 @@ def _scene():
 def test_scan_matches_analytic_distances_and_skips_glass():
     w = _scene()
     cfg = LidarConfig(beams=360)
-    r = np.asarray(jax.jit(lambda w, p: lidar_scan(w, p, cfg))(w, jnp.zeros(3)))
+    fn = jax.jit(lambda w, p: lidar_scan(w, p, cfg))
+    r = np.asarray(fn(w, jnp.zeros(3)))
     a = scan_angles(cfg)
     idx = lambda deg: int(np.argmin(np.abs(a - math.radians(deg))))  # noqa: E731
     assert r.shape == (360,) and r.dtype == np.float32
@@ -36,7 +37,7 @@ def test_scan_matches_analytic_distances_and_skips_glass():
     assert abs(r[idx(-180)] - (6.0 - ped_r)) < 1e-4  # the curb (0.15 m) is below the plane
     assert np.isinf(r[idx(135)])                 # nothing there
     # Same scan seen from a rotated pose: beam angles are robot-relative.
-    r2 = np.asarray(lidar_scan(w, jnp.asarray([0.0, 0.0, math.pi / 2]), cfg))
+    r2 = np.asarray(fn(w, jnp.asarray([0.0, 0.0, math.pi / 2])))
     assert abs(r2[idx(0)] - 5.9) < 1e-4 and abs(r2[idx(-90)] - 4.9) < 1e-4
 
 
@@ -44,7 +45,7 @@ def test_scan_against_brute_force_circle_distances():
     w = _scene()
     pose = np.array([1.0, -0.5, 0.3])
     cfg = LidarConfig(beams=90, range_max_m=100.0)
-    r = np.asarray(lidar_scan(w, jnp.asarray(pose, jnp.float32), cfg))
+    r = np.asarray(jax.jit(lambda w, p: lidar_scan(w, p, cfg))(w, jnp.asarray(pose, jnp.float32)))
     # Beam by beam: march along the ray in fine steps and find the first point inside an obstacle.
     wn = {k: np.asarray(v) for k, v in vars(w).items()}
     for k, ang in enumerate(scan_angles(cfg)):
@@ -68,6 +69,6 @@ def test_scan_against_brute_force_circle_distances():
 
 def test_scan_vmaps():
     ws = W.stack_worlds([W.make_world("corridor", s) for s in range(2)])
-    r = jax.vmap(lambda w, p: lidar_scan(w, p))(ws, ws.start)
+    r = jax.jit(jax.vmap(lambda w, p: lidar_scan(w, p)))(ws, ws.start)
     assert r.shape == (2, 360)
     assert np.all(np.asarray(r)[np.isfinite(np.asarray(r))] > 0.1)

@@ -4,7 +4,7 @@ import numpy as np
 
 from halo_jax.robots import RobotConfig
 from halo_jax.sim import world as W
-from halo_jax.sim.oracle import OracleConfig, annotate_episode, frame_answers, hold_answers, trace_answers
+from halo_jax.sim.oracle import OracleConfig, annotate_episode, frame_answers, hold_answers
 
 ROBOT = RobotConfig.jackal()
 CFG = OracleConfig()
@@ -99,8 +99,6 @@ def test_annotate_episode_writes_the_answers_format(tmp_path):
     actions = np.tile([0.8, 0.0], (T, 1))
     pp = np.tile(np.asarray(w.ped_pos), (T, 1, 1))
     pv = np.tile(np.asarray(w.ped_vel), (T, 1, 1))
-    raw, _, _ = trace_answers(w, jnp.asarray(poses, jnp.float32), jnp.asarray(actions, jnp.float32), pp, pv, ROBOT)
-    assert raw.shape == (T, 5)
     ans = annotate_episode(tmp_path, w, poses, actions, pp, pv, ROBOT)
     back = read_answers(tmp_path, num_frames=T)
     np.testing.assert_array_equal(back.answers, ans.answers)

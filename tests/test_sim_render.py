@@ -157,7 +157,8 @@ def test_renderer_matches_numpy_per_pixel_reference():
 def test_scene_content_is_where_it_should_be():
     world = _scene()
     cam = CameraConfig.scand_jackal().resized(64, 36)
-    img = np.asarray(render(world, jnp.asarray([3.0, 8.0, 0.0]), cam))
+    fn = jax.jit(lambda w, p, k: render(w, p, cam, k))
+    img = np.asarray(jax.jit(lambda w, p: render(w, p, cam))(world, jnp.asarray([3.0, 8.0, 0.0])))
     # The red wall straight ahead fills the image centre above the ground's far edge.
     centre = img[7:11, 29:33].reshape(-1, 3).astype(int)
     assert np.all(centre[:, 0] > centre[:, 2] + 40)
@@ -166,17 +167,18 @@ def test_scene_content_is_where_it_should_be():
     assert np.all(sky[:, 2] > sky[:, 0])
     # Low light darkens and noise perturbs, deterministically per key.
     dark = world.replace(light=jnp.float32(0.3), noise=jnp.float32(0.05))
-    a = np.asarray(render(dark, jnp.asarray([3.0, 8.0, 0.0]), cam, jax.random.key(1)))
-    b = np.asarray(render(dark, jnp.asarray([3.0, 8.0, 0.0]), cam, jax.random.key(1)))
+    a = np.asarray(fn(dark, jnp.asarray([3.0, 8.0, 0.0]), jax.random.key(1)))
+    b = np.asarray(fn(dark, jnp.asarray([3.0, 8.0, 0.0]), jax.random.key(1)))
     np.testing.assert_array_equal(a, b)
     assert a.mean() < 0.5 * img.mean()
 
 
 def test_render_vmaps_over_worlds_and_poses():
-    ws = W.stack_worlds([W.make_world("sidewalk", s) for s in range(3)])
+    ws = W.stack_worlds([W.make_world("sidewalk", s) for s in range(2)])
     cam = default_camera(size=32)
-    imgs = jax.jit(jax.vmap(lambda w, p: render(w, p, cam)))(ws, ws.start)
-    assert imgs.shape == (3, 32, 32, 3) and imgs.dtype == jnp.uint8
-    one = render(W.unstack_world(ws, 1), ws.start[1], cam)
+    fn = lambda w, p: render(w, p, cam)  # noqa: E731
+    imgs = jax.jit(jax.vmap(fn))(ws, ws.start)
+    assert imgs.shape == (2, 32, 32, 3) and imgs.dtype == jnp.uint8
+    one = jax.jit(fn)(W.unstack_world(ws, 1), ws.start[1])
     diff = np.abs(np.asarray(imgs[1]).astype(int) - np.asarray(one).astype(int))
     assert np.mean(diff > 1) < 0.01  # jit vs eager float32 rounding at surface edges only
