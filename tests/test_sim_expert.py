@@ -91,3 +91,17 @@ def test_danger_run_is_cut_before_the_collision():
     n = cut_danger_trace(np.asarray(ttc), np.asarray(trace.active), keep_s=1.0)
     assert 1 <= n < int(np.asarray(trace.active).sum())
     assert float(ttc[n - 1]) <= 1.0 and np.all(np.asarray(ttc[: n - 1]) > 1.0)
+
+
+def test_run_danger_batches_cut_runs():
+    from halo_jax.sim.expert import run_danger
+
+    b = W._Builder(W.WorldShape(raster_hw=(64, 96), cell_m=0.25, max_boxes=2, max_cylinders=2, max_pedestrians=2),
+                   np.random.default_rng(0), background=W.SIDEWALK)
+    b.cyl(8.0, 10.3, 0.5, 1.0, (0, 120, 0))
+    w = b.build(start=(3.0, 10.0, 0.0), goal=(20.0, 10.0), family="sidewalk")
+    trace, n_keep = run_danger(W.stack_worlds([w, w.replace(start=jnp.asarray([2.0, 10.0, 0.0]))]), jax.random.key(0),
+                               ROBOT, SimConfig(camera=None, max_steps=80))
+    active = np.asarray(trace.active).sum(1)
+    assert np.all(n_keep >= 1) and np.all(n_keep < active)
+    assert n_keep[1] > n_keep[0]  # starting farther away, the run lasts longer

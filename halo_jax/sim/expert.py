@@ -32,7 +32,7 @@ from halo_jax.robots import RobotConfig
 from halo_jax.sim import world as W
 from halo_jax.sim.dynamics import _rect_circle_gap, footprint_clearance
 
-__all__ = ["ExpertConfig", "ExpertCarry", "plan_costs", "cost_to_go", "expert_init", "make_expert_policy",
+__all__ = ["ExpertConfig", "ExpertCarry", "plan_costs", "cost_to_go", "expert_init", "make_expert_policy", "run_expert", "run_danger",
            "make_danger_policy", "danger_init", "cut_danger_trace"]
 
 _BLOCKED = 500.0  # traversal cost of an inflated obstacle cell (finite, so the field stays finite)
@@ -343,3 +343,57 @@ def cut_danger_trace(collision_in: np.ndarray, active: np.ndarray, keep_s: float
     close = np.flatnonzero(collision_in[:n_active] <= keep_s)
     n = int(close[0]) + 1 if len(close) else n_active
     return max(1, min(n, n_active))
+
+
+# ----------------------------------------------------------------------------- trials
+
+
+def run_expert(worlds, key, robot: RobotConfig, sim_config=None, config: ExpertConfig = ExpertConfig()):
+    """The expert's drive in every stacked world (one jitted, vmapped closed loop).
+
+    Args:
+      worlds: stacked Worlds (leading axis N); key: PRNG key.
+      robot: the preset; sim_config: a `halo_jax.sim.loop.SimConfig` (default: no camera, this
+        robot); config: expert settings.
+    Returns:
+      (final SimState, Trace), leading axis N; the expert trajectory of trial i is
+      `trace.pose[i][trace.active[i]]`.
+    """
+    from halo_jax.sim.loop import SimConfig, make_episode
+
+    sim_config = sim_config or SimConfig(robot=robot, camera=None)
+    n = worlds.start.shape[0]
+
+    def one(world, k):
+        carry = expert_init(world, robot, config)
+        final, trace, _ = make_episode(make_expert_policy(robot, config, sim_config.dt), sim_config)(world, carry, k)
+        return final, trace
+
+    return jax.jit(jax.vmap(one))(worlds, jax.random.split(key, n))
+
+
+def run_danger(worlds, key, robot: RobotConfig, sim_config=None, keep_s: float = 1.0, speed: float = 1.0):
+    """Danger scenes in every stacked world: careless drives at an obstacle, and where to cut them.
+
+    Returns:
+      (Trace with leading axis N, n_keep (N,) int: frames to keep per trial, cut `keep_s`
+      before the held action would collide; see `cut_danger_trace`).
+    """
+    from halo_jax.sim.loop import SimConfig, make_episode
+    from halo_jax.sim.oracle import time_to_collision
+
+    sim_config = sim_config or SimConfig(robot=robot, camera=None, max_steps=120)
+    n = worlds.start.shape[0]
+
+    def one(world, k):
+        k1, k2 = jax.random.split(k)
+        carry = danger_init(world, k1, robot)
+        _, trace, _ = make_episode(make_danger_policy(robot, speed), sim_config)(world, carry, k2)
+        ttc = jax.vmap(lambda p, a, pp, pv: time_to_collision(world, p, a, pp, pv, robot))(
+            trace.pose, trace.action, trace.ped_pos, trace.ped_vel)
+        return trace, ttc
+
+    trace, ttc = jax.jit(jax.vmap(one))(worlds, jax.random.split(key, n))
+    ttc, active = np.asarray(ttc), np.asarray(trace.active)
+    n_keep = np.asarray([cut_danger_trace(ttc[i], active[i], keep_s, sim_config.dt) for i in range(n)])
+    return trace, n_keep
