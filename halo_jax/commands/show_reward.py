@@ -1,0 +1,124 @@
+"""`halo-jax show-reward BUNDLE EPISODE_DIR --frames 0,10,20 [--out PNG]`: the qualitative figure."""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "show-reward", help="draw the 25 candidate trajectories coloured by predicted reward (PNG)",
+        description="For each frame: the 25 candidate 3-s trajectories around the reference action, "
+                    "projected on the encoder's view of the camera image and coloured by the "
+                    "bundle's predicted reward, beside the same trajectories coloured by the target "
+                    "ranking from the frame's answers (the paper's qualitative figure).")
+    p.add_argument("bundle", metavar="BUNDLE", help="reward bundle from halo-jax export-reward")
+    p.add_argument("episode", metavar="EPISODE_DIR", help="episode with features (and answers for the targets)")
+    p.add_argument("--frames", required=True, help="comma-separated frame indices, e.g. 0,10,20")
+    p.add_argument("--out", default=None, help="PNG to write (default: EPISODE_DIR/reward_frames.png)")
+    p.set_defaults(func=run)
+
+
+def parse_frames(text: str, n: int) -> list[int]:
+    from halo_jax.errors import InputError
+
+    try:
+        frames = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise InputError(f"--frames: expected comma-separated integers, got {text!r}") from None
+    if not frames:
+        raise InputError("--frames: no frame given")
+    for f in frames:
+        if not 0 <= f < n:
+            raise InputError(f"--frames: frame {f} is out of range for an episode of {n} frames")
+    return frames
+
+
+def project_trajectories(actions, camera, horizon_s: float = 3.0, dt: float = 0.1):
+    """(A, 2) actions -> list of (k, 2) pixel polylines (points in front of the camera, in the image)."""
+    import jax
+    import numpy as np
+
+    from halo_jax.geometry import ground_homography, rollout_unicycle
+
+    poses = np.asarray(jax.vmap(lambda a: rollout_unicycle(a, horizon_s, dt))(np.asarray(actions, np.float32)))
+    h = np.asarray(ground_homography(camera), np.float64)
+    lines = []
+    for p in poses:
+        g = np.concatenate([p[:, :2], np.ones((p.shape[0], 1))], axis=1) @ h.T
+        front = g[:, 2] > 1e-6
+        uv = g[front, :2] / g[front, 2:3]
+        lines.append(uv)
+    return lines
+
+
+def run(args) -> int:
+    import os
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from halo_jax.data.answers import read_answers
+    from halo_jax.data.episode import read_episode
+    from halo_jax.data.features import EvalTransform, eval_transform, read_features
+    from halo_jax.errors import InputError
+    from halo_jax.export import load_reward
+    from halo_jax.reward.dataset import preference_targets
+
+    scorer = load_reward(args.bundle)
+    ep = read_episode(args.episode)
+    feats, _ = read_features(args.episode, expect_encoder=scorer.model.encoder)
+    if feats.shape[0] != len(ep):
+        raise InputError(f"{Path(args.episode) / 'features.npy'}: {feats.shape[0]} rows for {len(ep)} frames")
+    frames = parse_frames(args.frames, len(ep))
+    answers = read_answers(args.episode, num_frames=len(ep))
+    cam = scorer.camera
+    transform = EvalTransform(resize_short=scorer.model.resize_short, crop=scorer.model.image_size)
+
+    refs, ans = [], []
+    for f in frames:
+        a = answers.answers[f]
+        corr = answers.corrective[f]
+        use_corr = bool(a[4]) and bool(np.all(np.isfinite(corr)))
+        refs.append(corr if use_corr else np.array([ep.v[f], ep.omega[f]], np.float32))
+        ans.append(a)
+    actions, rankings, _ = preference_targets(np.asarray(refs, np.float32), np.asarray(ans, bool), scorer.grid)
+    rewards = np.asarray(scorer.score(np.asarray(feats[frames]), actions))
+
+    fig, axes = plt.subplots(len(frames), 2, figsize=(9, 4.4 * len(frames)), squeeze=False)
+    cmap = plt.get_cmap("viridis")
+    for row, f in enumerate(frames):
+        img = eval_transform(ep.image(f), transform)
+        lines = project_trajectories(actions[row], cam, scorer.model.horizon_s)
+        r = rewards[row]
+        rn = (r - r.min()) / max(float(r.max() - r.min()), 1e-9)
+        pos = np.empty(len(r))
+        pos[rankings[row]] = np.arange(len(r))
+        tn = 1.0 - pos / max(len(r) - 1, 1)
+        best = int(np.argmax(r))
+        for col, (values, title) in enumerate([
+                (rn, f"frame {f}: predicted reward (best #{best})"),
+                (tn, f"frame {f}: target ranking" + ("" if answers.answered[f] else " (not answered)"))]):
+            ax = axes[row, col]
+            ax.imshow(img)
+            order = np.argsort(values)  # best drawn last, on top
+            for k in order:
+                uv = lines[k]
+                if len(uv) > 1:
+                    ax.plot(uv[:, 0], uv[:, 1], color=cmap(values[k]), lw=2.5 if k == 12 else 1.5,
+                            ls="--" if k == 12 else "-")
+            ax.set_xlim(0, cam.width)
+            ax.set_ylim(cam.height, 0)
+            ax.set_title(title, fontsize=9)
+            ax.axis("off")
+    sm = plt.cm.ScalarMappable(cmap=cmap)
+    fig.colorbar(sm, ax=axes.ravel().tolist(), shrink=0.6, label="normalised reward / rank (1 = best); dashed = reference")
+    out = Path(args.out) if args.out else Path(args.episode) / "reward_frames.png"
+    tmp = out.with_name(f".{out.name}.tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, out)
+    print(str(out))
+    return 0
