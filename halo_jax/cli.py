@@ -20,6 +20,9 @@ COMMAND_MODULES = [
     "halo_jax.commands.extract",
     "halo_jax.commands.annotate",
     "halo_jax.commands.features",
+    "halo_jax.commands.train_reward",
+    "halo_jax.commands.export_reward",
+    "halo_jax.commands.show_reward",
 ]
 
 
