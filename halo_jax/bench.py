@@ -18,6 +18,7 @@ WORKLOAD_MODULES = [
     "halo_jax.extract_bench",
     "halo_jax.sim_bench",
     "halo_jax.planning_bench",
+    "halo_jax.rl_bench",
 ]
 
 _WORKLOADS: dict[str, Callable[[], dict]] = {}

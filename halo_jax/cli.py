@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "halo_jax.commands.bench",
     "halo_jax.commands.extract",
     "halo_jax.commands.annotate",
+    "halo_jax.commands.train_policy",
     "halo_jax.commands.features",
     "halo_jax.commands.train_reward",
     "halo_jax.commands.export_reward",

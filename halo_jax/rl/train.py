@@ -16,6 +16,7 @@ produced without stopping.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import tempfile
@@ -115,9 +116,11 @@ def validation_metrics(actor_params, nets: Networks, val: dict, bank, future, ha
             "val/frechet": jnp.sum(fr * w) / jnp.maximum(jnp.sum(w), 1.0)}
 
 
+@functools.lru_cache(maxsize=8)
 def make_trainer(config: TrainConfig, nets: Networks, algo_config=None, grid: int = 0, *,
                  horizon_s: float = 3.0, dt: float = 0.1) -> Trainer:
-    """Jitted, seed-vmapped init / update / evaluate for `config.algo`."""
+    """Jitted, seed-vmapped init / update / evaluate for `config.algo` (cached: equal arguments
+    share the compiled functions, so a resumed run in the same process does not recompile)."""
     if config.algo == "iql":
         ac = algo_config or IQLConfig(max_steps=config.steps)
         init_one = partial(init_iql, config=ac, nets=nets, grid=grid)
@@ -326,4 +329,14 @@ def fit(data, out_dir, config: TrainConfig, nets: Networks, algo_config=None, *,
     _write_jsonl(out_dir / METRICS_FILE, history)
     plot_curves(history, out_dir / CURVES_FILE, config.algo)
     mgr.close()
-    return {"agents": agents, "history": history, "trainer": trainer, "step": step}
+    bundles = []
+    if step >= config.steps:
+        from halo_jax.export import export_policy
+
+        for i, s in enumerate(seeds):
+            actor = jax.tree.map(lambda x: np.asarray(x[i]), agents.actor)
+            last = [h for h in history if h["seed"] == s and "val/action_error" in h]
+            bundles.append(export_policy(out_dir / f"policy_seed{s}.msgpack", actor, nets.config, meta={
+                "algo": config.algo, "seed": s, "step": step, "reward": data.meta.get("reward"),
+                "val": {k: v for k, v in (last[-1] if last else {}).items() if k.startswith("val/")}}))
+    return {"agents": agents, "history": history, "trainer": trainer, "step": step, "bundles": bundles}

@@ -1,0 +1,111 @@
+"""Transitions: hindsight goals, goals in the robot frame, action normalisation, reward relabelling."""
+
+import numpy as np
+import pytest
+
+from halo_jax.data.episode import read_episode, write_episode
+from halo_jax.nn.policy import ActionScale
+from halo_jax.rl.transitions import (RewardConfig, TransitionConfig, build_offline_data, goal_in_frame,
+                                     hindsight_goals)
+
+
+def _straight_episode(tmp_path, name, n=40, speed=1.0, dt=0.2, scan=True):
+    t = np.arange(n) * dt
+    pose = np.stack([speed * t, np.zeros(n), np.zeros(n)], -1)
+    angles = np.linspace(-np.pi / 2, np.pi / 2, 9).astype(np.float32)
+    ranges = np.full((n, 9), np.inf, np.float32)
+    ranges[:, 4] = 3.0  # an obstacle 3 m straight ahead in every frame
+    write_episode(tmp_path / name, stamps=t, pose=pose, v=np.full(n, speed), omega=np.zeros(n),
+                  images=[np.zeros((8, 8, 3), np.uint8)] * n, scan=ranges if scan else None,
+                  scan_angles=angles if scan else None, meta={})
+    return read_episode(tmp_path / name)
+
+
+def test_goal_in_frame_hand_value():
+    xy, polar = goal_in_frame(np.array([1.0, 3.0]), np.array([1.0, 1.0, np.pi / 2]))
+    np.testing.assert_allclose(xy, [2.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(polar, [2.0, 0.0], atol=1e-6)
+    _, polar = goal_in_frame(np.array([0.0, 1.0]), np.array([0.0, 0.0, 0.0]))
+    np.testing.assert_allclose(polar, [1.0, np.pi / 2], atol=1e-6)
+
+
+def test_hindsight_goals_ahead_held_and_done():
+    n = 200
+    pose = np.stack([np.arange(n) * 0.25, np.zeros(n), np.zeros(n)], -1)  # 0.25 m per frame
+    cfg = TransitionConfig(hold_frames=(5, 20))
+    goals, done = hindsight_goals(pose, cfg, np.random.default_rng(0))
+    assert goals.shape == (n - 1, 2) and done.shape == (n - 1,)
+    # Every goal is a recorded position at or ahead of its frame (straight path: x grows).
+    assert np.all(goals[:, 0] >= pose[:-1, 0] - 1e-9)
+    assert set(np.round(goals[:, 0] / 0.25, 6)).issubset(set(np.arange(n, dtype=float)))
+    # Held for stretches of at most 20 frames; a stretch ends where its goal is reached.
+    change = np.flatnonzero(np.any(np.diff(goals, axis=0) != 0, axis=1)) + 1
+    lengths = np.diff(np.concatenate([[0], change, [n - 1]]))
+    # (Near the end consecutive stretches share the truncated goal, the last pose: merged here.)
+    assert lengths[:-1].max() <= 20 and np.all(goals[change[-1]:] == pose[-1, :2])
+    reached = np.abs(pose[1:, 0] - goals[:, 0]) <= cfg.goal_tolerance_m
+    np.testing.assert_array_equal(done, reached.astype(np.float32))
+    assert done.sum() >= 1
+    # Distances ~ N(10, 5) truncated: median near 10 m.
+    d = goals[:, 0] - pose[:-1, 0]
+    assert 2.0 < np.median(d[:100]) < 14.0
+
+
+def test_action_normalisation_by_robot_limits():
+    s = ActionScale.from_robot(__import__("halo_jax.robots", fromlist=["RobotConfig"]).RobotConfig.jackal())
+    np.testing.assert_allclose(s.normalize(np.array([[1.0, 2.0], [0.0, -1.0], [3.0, 0.0]])),
+                               [[0.0, 1.0], [-1.0, -0.5], [1.0, 0.0]], atol=1e-6)
+    np.testing.assert_allclose(s.denormalize(s.normalize(np.array([0.4, -0.3]))), [0.4, -0.3], atol=1e-6)
+
+
+def test_her_relabel_matches_the_planning_reward_and_grid(tmp_path):
+    import jax.numpy as jnp
+
+    from halo_jax.planning.costs import CostConfig, hand_engineered_reward
+    from halo_jax.robots import RobotConfig
+
+    eps = [_straight_episode(tmp_path, f"e{i}") for i in range(3)]
+    feats = [np.zeros((len(e), 16, 8), np.float16) for e in eps]
+    data = build_offline_data(eps, feats, TransitionConfig(grid_augmentation=True), RewardConfig(kind="her"))
+    assert len(data.train) + len(data.val) == 3 * 39 and len(data.val) == 39  # one validation episode
+    assert set(np.unique(data.val.episode)).isdisjoint(np.unique(data.train.episode))
+    t = data.train
+    i = 5
+    angles = np.asarray(eps[0].scan_angles)
+    want = hand_engineered_reward(jnp.asarray(t.grid_actions[i]), jnp.asarray(t.goal_xy[i]), jnp.asarray(eps[0].scan[0]),
+                                  jnp.asarray(angles), jnp.asarray(t.prev_action[i]),
+                                  robot_width_m=RobotConfig.jackal().width_m, config=CostConfig(collision_cost=10.0))
+    np.testing.assert_allclose(t.grid_rewards[i], want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(t.reward, t.grid_rewards[:, 12])
+    np.testing.assert_allclose(t.grid_actions[:, 12], t.action)
+    assert t.grid_actions.shape[1:] == (25, 2)
+
+
+def test_halo_relabel_geometric_part_plus_fifth_of_the_learned_reward(tmp_path):
+    eps = [_straight_episode(tmp_path, "e0", scan=False)]
+    feats = [np.random.default_rng(0).normal(size=(len(eps[0]), 16, 8)).astype(np.float16)]
+
+    def score(features, actions):  # a stand-in learned reward: mean feature + speed
+        return np.asarray(features, np.float32).mean(axis=(1, 2))[:, None] + np.asarray(actions)[..., 0]
+
+    data = build_offline_data(eps, feats, TransitionConfig(val_fraction=0.0), RewardConfig(kind="halo"), score=score)
+    t = data.train
+    # Straight at 1 m/s for the 1-s horizon: end point (1, 0); a goal straight ahead of it gives no
+    # heading error, one behind it (the truncated goals near the end) a heading error of pi.
+    d_goal = np.abs(t.goal_xy[:, 0] - 1.0)
+    theta = np.where(t.goal_xy[:, 0] < 1.0, np.pi, 0.0)
+    assert (theta > 0).any() and (theta == 0).any()
+    learned = feats[0][t.frame].astype(np.float32).mean(axis=(1, 2)) + 1.0
+    np.testing.assert_allclose(t.reward, -(0.2 * d_goal + theta) + 0.2 * learned, rtol=1e-4, atol=1e-4)
+
+
+def test_bad_inputs_raise_input_errors(tmp_path):
+    from halo_jax.errors import InputError
+
+    ep = _straight_episode(tmp_path, "noscan", scan=False)
+    with pytest.raises(InputError, match="scan"):
+        build_offline_data([ep], [np.zeros((len(ep), 16, 8), np.float16)], TransitionConfig(), RewardConfig(kind="her"))
+    with pytest.raises(InputError, match="reward bundle"):
+        build_offline_data([ep], [np.zeros((len(ep), 16, 8), np.float16)], TransitionConfig(), RewardConfig(kind="halo"))
+    with pytest.raises(InputError, match="features have"):
+        build_offline_data([ep], [np.zeros((3, 16, 8), np.float16)], TransitionConfig(), RewardConfig(kind="her"))
