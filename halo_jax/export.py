@@ -17,6 +17,7 @@ the bundle and the inference dependencies only. (A policy bundle will live here 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import tempfile
 from pathlib import Path
@@ -149,7 +150,7 @@ class RewardScorer:
 def load_reward(path) -> RewardScorer:
     """Load a reward bundle: a `RewardScorer` whose `.score(features, actions) -> rewards` is jitted.
 
-    Rewards equal the training code's `RewardModel.apply(params, ..., train=False)` exactly.
+    Rewards equal the training code's jitted `RewardModel.apply(params, ..., train=False)` exactly.
     """
     import jax
     import jax.numpy as jnp
@@ -161,8 +162,12 @@ def load_reward(path) -> RewardScorer:
     params = jax.tree.map(jnp.asarray, b["params"])
 
     @jax.jit
-    def score(features, actions):
+    def apply(params, features, actions):
         return model.apply({"params": params}, features, actions, train=False)
+
+    # Parameters are an argument, not closed-over constants: the compiled program is the same one
+    # the training code's jitted eval runs, so rewards agree bit for bit.
+    score = functools.partial(apply, params)
 
     return RewardScorer(score=score, model=b["model"], camera=b["camera"], grid=b["grid"], meta=b["meta"])
 
