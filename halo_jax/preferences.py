@@ -34,6 +34,10 @@ FLAT_TEMPERATURE = 1.0  # in grid steps
 DISALLOWED_MASS = 0.05  # the paper's "at most 5%"
 _BISECTION_STEPS = 60
 _MIN_LOG_TAU = -12.0  # tau >= 6e-6 grid steps: exp(-d/tau) underflows to 0 long before
+# Actions within this many grid steps of the reference count as the reference itself, on no
+# side: clipping at a limit can leave a grid value a rounding error away from v* (v* = 1e-17
+# clipped to 0, say), and no temperature can push such a neighbour's mass under 5%.
+SAME_AS_REFERENCE_STEPS = 1e-3
 
 
 def action_grid(reference, *, n_v: int = 5, n_w: int = 5, v_res: float = 0.3, w_res: float = 0.24,
@@ -95,8 +99,8 @@ def sharp_temperature(dist, dis_mask, allowed_weights, *, flat: float = FLAT_TEM
 def _axis_energy(values, ref, res, allow_below, allow_above, flat, max_mass):
     """Boltzmann energies |x - x*| / tau of one axis (in grid steps), with per-side temperatures."""
     dist = jnp.abs(values - ref) / res
-    below = values < ref
-    above = values > ref
+    below = (values < ref) & (dist > SAME_AS_REFERENCE_STEPS)
+    above = (values > ref) & (dist > SAME_AS_REFERENCE_STEPS)
     dis = (below & ~allow_below) | (above & ~allow_above)
     allowed_w = jnp.where(dis, 0.0, jnp.exp(-dist / flat))
     tau_sharp = sharp_temperature(dist, dis, allowed_w, flat=flat, max_mass=max_mass)

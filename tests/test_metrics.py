@@ -40,12 +40,17 @@ def frechet_np(p, q):
 curves = st.integers(1, 9).flatmap(lambda n: arrays(np.float32, (n, 2), elements=st.floats(-10, 10, width=32)))
 
 
+def pad_to(x, n=9):
+    """Repeat the last point up to n points: one compiled shape for every drawn curve."""
+    return np.concatenate([x, np.repeat(x[-1:], n - len(x), 0)])
+
+
 @given(curves, curves)
 def test_frechet_properties(p, q):
-    d_pq = float(discrete_frechet(p, q))
+    d_pq = float(frechet(pad_to(p), pad_to(q)))
     assert d_pq == pytest.approx(frechet_np(p, q), rel=1e-5, abs=1e-4)
-    assert d_pq == pytest.approx(float(discrete_frechet(q, p)), rel=1e-5, abs=1e-5)
-    assert float(discrete_frechet(p, p)) == pytest.approx(0.0, abs=1e-6)
+    assert d_pq == pytest.approx(float(frechet(pad_to(q), pad_to(p))), rel=1e-5, abs=1e-5)
+    assert float(frechet(pad_to(p), pad_to(p))) == pytest.approx(0.0, abs=1e-6)
     endpoints = max(np.linalg.norm(p[0] - q[0]), np.linalg.norm(p[-1] - q[-1]))
     assert d_pq >= endpoints - 1e-4
 

@@ -43,14 +43,15 @@ def boltzmann_np(actions, ref, answers, v_res=0.3, w_res=0.24, flat=1.0, mass=0.
     """Independent reference: per-axis temperatures found by a dense scan over tau."""
     def axis(vals, r, res, allow_below, allow_above):
         d = np.abs(vals - r) / res
-        dis = ((vals < r) & (not allow_below)) | ((vals > r) & (not allow_above))
-        def dis_mass(tau):
-            w = np.where(dis, np.exp(-d / tau), np.exp(-d / flat))
-            return w[dis].sum() / w.sum()
+        dis = ((vals < r) & (d > 1e-3) & (not allow_below)) | ((vals > r) & (d > 1e-3) & (not allow_above))
+        def dis_mass(tau):  # tau: (K,) candidate temperatures -> (K,) disallowed masses
+            w_dis = np.where(dis, np.exp(-d[None] / np.asarray(tau)[:, None]), 0.0)
+            w_ok = np.where(dis, 0.0, np.exp(-d / flat))
+            return w_dis.sum(1) / (w_dis.sum(1) + w_ok.sum())
         tau = flat
-        if dis.any() and dis_mass(flat) > mass:
+        if dis.any() and dis_mass([flat])[0] > mass:
             taus = np.exp(np.linspace(np.log(flat), -12, 20001))
-            tau = taus[np.argmax([dis_mass(t) <= mass for t in taus])]
+            tau = taus[np.argmax(dis_mass(taus) <= mass)]
         return np.where(dis, np.exp(-d / tau), np.exp(-d / flat))
     left, right, dec, acc = answers
     p = axis(actions[:, 0], ref[0], v_res, dec, acc) * axis(actions[:, 1], ref[1], w_res, right, left)
@@ -85,14 +86,26 @@ def test_boltzmann_properties(v, w, bits):
     # The 95% rule on every axis: disallowed sides hold at most 5% of the marginal mass.
     r = np.asarray(ref)
     left, right, dec, acc = ans
-    dis_v = ((g[:, 0] < r[0]) & (not dec)) | ((g[:, 0] > r[0]) & (not acc))
-    dis_w = ((g[:, 1] > r[1]) & (not left)) | ((g[:, 1] < r[1]) & (not right))
+    # Grid values within 1e-3 steps of the reference count as the reference (clipping artefacts).
+    dv, dw = (g[:, 0] - r[0]) / 0.3, (g[:, 1] - r[1]) / 0.24
+    dis_v = ((dv < -1e-3) & (not dec)) | ((dv > 1e-3) & (not acc))
+    dis_w = ((dw > 1e-3) & (not left)) | ((dw < -1e-3) & (not right))
     assert p[dis_v].sum() <= 0.05 + 1e-5
     assert p[dis_w].sum() <= 0.05 + 1e-5
     # Allowed sides keep the flat temperature: the allowed neighbour one step away has
     # exp(-1) of the reference's weight on that axis.
     if left and g[13, 1] > r[1] + 1e-6:
         assert p[13] / p[12] == pytest.approx(math.exp(-(g[13, 1] - r[1]) / 0.24), rel=1e-3)
+
+
+def test_clipping_residue_counts_as_reference():
+    # v* = 2e-17 clips the two slower grid values to 0: a rounding error below v*, not a
+    # disallowed "slower" action, so the 95% rule does not apply to them.
+    ref = jnp.array([1.9172312e-17, 0.0], jnp.float32)
+    g = np.asarray(action_grid(ref))
+    p = np.asarray(boltz(g, ref, np.zeros(4, bool))).reshape(5, 5)
+    np.testing.assert_allclose(p[0], p[2], rtol=1e-6)
+    assert p[3:].sum() <= 0.05 + 1e-6
 
 
 def test_disallowed_side_is_sharp():
@@ -142,7 +155,8 @@ def test_ranking_properties(v, w, bits):
     assert sigma[0] == 12
     p = np.asarray(boltz(g, ref, ans))
     rest = p[sigma[1:]]
-    assert np.all(np.diff(rest) <= 1e-7)
+    # Non-increasing up to the documented 1e-4-step rounding of the energies.
+    assert np.all(rest[1:] <= rest[:-1] * (1 + 2e-4) + 1e-12)
     # Ties broken by index (underflowed probabilities are still ordered by their energies).
     for a, b in zip(sigma[1:-1], sigma[2:]):
         if p[a] == p[b] and p[a] > 1e-30:
