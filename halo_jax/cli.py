@@ -24,6 +24,7 @@ COMMAND_MODULES = [
     "halo_jax.commands.train_reward",
     "halo_jax.commands.export_reward",
     "halo_jax.commands.show_reward",
+    "halo_jax.commands.benchmark",
 ]
 
 

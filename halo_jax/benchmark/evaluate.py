@@ -1,0 +1,234 @@
+"""The closed-loop evaluation of the paper's Table 1 in the shipped simulator.
+
+Scenarios: the simulator's three evaluation families (outdoor crosswalk, low-light pavement,
+glass hallway), never driven in training. Each scenario has one fixed layout (`world_seed`);
+each of its trials randomises the start pose and the pedestrians (`trial_worlds`), and every
+method runs in the very same trial worlds. The expert (privileged planner) drives each trial
+too: its trajectory is the reference of the trial's normalised length and Frechet distance.
+
+Methods (keys of `halo_jax.benchmark.table`):
+
+  dwa         DWA on the LiDAR scan (the paper's dagger);
+  her_*       offline policies trained on the hand-engineered reward (its obstacle term read the
+              LiDAR scans at training time: dagger); at test time they see the camera + goal;
+  halo_*      offline policies trained on the HALO reward: camera + goal;
+  halo_dwa    DWA without its obstacle term, minus lambda_halo x the HALO reward of each
+              candidate: camera + goal, no LiDAR.
+
+Learned methods see only the camera image, encoded in the loop by the same encoder as the
+training features (rendered directly in the encoder's view, `BenchmarkPreset.encoder_camera`),
+and the goal in the robot frame (distance, bearing). No policy but the expert reads the
+`privileged` world. All trials of all scenarios of one method are one jitted, vmapped program
+(`halo_jax.sim.loop.run_trials`).
+
+Metrics per trial: success (goal reached without collision within the time limit),
+normalised trajectory length L / L_expert and discrete Frechet distance to the expert's path
+(`halo_jax.metrics`); the table reports the success rate and the means over all trials.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from halo_jax.robots import RobotConfig
+
+__all__ = ["trial_worlds", "evaluation_worlds", "sim_config", "make_policy", "run_method", "trial_metrics",
+           "summarise", "polar_goal", "EvalResult"]
+
+
+def trial_worlds(scenario: str, config, *, robot: RobotConfig = RobotConfig.jackal()):
+    """The `config.trials` trial worlds of one scenario, stacked (leading axis = trials).
+
+    The layout is `make_world(scenario, config.world_seed)`; trial i draws (seeded NumPy, host)
+    a start-pose jitter and a jitter of every pedestrian's start position and preferred speed. A
+    start that would collide is jittered less (down to none); pedestrians placed within 2 m of
+    the start are moved 3 m on along their way.
+    """
+    from halo_jax.sim.dynamics import in_collision
+    from halo_jax.sim.world import EVAL_SCENARIOS, FAMILIES, make_world, stack_worlds
+
+    base = make_world(scenario, config.world_seed)
+    out = []
+    for i in range(config.trials):
+        rng = np.random.default_rng([int(config.seed), FAMILIES.index(scenario), i])
+        start0 = np.asarray(base.start, np.float64)
+        start = start0
+        for scale in (1.0, 0.5, 0.25, 0.0):
+            d = rng.uniform(-1.0, 1.0, size=3) * np.array([config.start_jitter_m, config.start_jitter_m,
+                                                            config.start_jitter_rad]) * scale
+            cand = start0 + d
+            if not bool(in_collision(jnp.asarray(cand, jnp.float32), base, robot, margin_m=0.1)):
+                start = cand
+                break
+        pos = np.asarray(base.ped_pos, np.float64).copy()
+        pref = np.asarray(base.ped_pref_vel, np.float64).copy()
+        valid = np.asarray(base.ped_valid)
+        jit = rng.uniform(-1.0, 1.0, size=pos.shape) * config.ped_jitter_m
+        fac = 1.0 + rng.uniform(-1.0, 1.0, size=(pos.shape[0], 1)) * config.ped_speed_jitter
+        pos = np.where(valid[:, None], pos + jit, pos)
+        pref = np.where(valid[:, None], pref * fac, pref)
+        for k in np.flatnonzero(valid):
+            if np.hypot(*(pos[k] - start[:2])) < 2.0:
+                sp = np.hypot(*pref[k])
+                u = pref[k] / sp if sp > 1e-6 else np.array([1.0, 0.0])
+                pos[k] = pos[k] + 3.0 * u
+        out.append(base.replace(start=jnp.asarray(start, jnp.float32), ped_pos=jnp.asarray(pos, jnp.float32),
+                                ped_vel=jnp.asarray(pref, jnp.float32), ped_pref_vel=jnp.asarray(pref, jnp.float32)))
+    assert scenario in EVAL_SCENARIOS, scenario
+    return stack_worlds(out)
+
+
+def evaluation_worlds(config, robot: RobotConfig = RobotConfig.jackal()):
+    """All scenarios' trial worlds stacked in scenario-major order: (S * trials, ...)."""
+    from halo_jax.sim.world import stack_worlds, unstack_world
+
+    per = [trial_worlds(s, config, robot=robot) for s in config.scenarios]
+    return stack_worlds([unstack_world(w, i) for w in per for i in range(config.trials)])
+
+
+def sim_config(config, robot: RobotConfig, camera):
+    """The closed loop's settings: `camera` None for the LiDAR-only methods."""
+    from halo_jax.sim.loop import SimConfig
+
+    return SimConfig(robot=robot, camera=camera, dt=config.dt, max_steps=config.max_steps,
+                     goal_radius_m=config.goal_radius_m)
+
+
+def polar_goal(goal_xy):
+    """(..., 2) goal in the robot frame (x, y) -> (..., 2) (distance m, bearing rad), the networks' goal."""
+    return jnp.stack([jnp.hypot(goal_xy[..., 0], goal_xy[..., 1]), jnp.arctan2(goal_xy[..., 1], goal_xy[..., 0])], -1)
+
+
+def make_policy(method: str, *, robot: RobotConfig, dwa_config=None, dt: float = 0.2, encoder: Callable | None = None,
+                act: Callable | None = None, score: Callable | None = None):
+    """A closed-loop policy `(obs, carry) -> (action, carry)` and whether it needs the camera.
+
+    Args:
+      method: 'expert', 'dwa', 'halo_dwa', or a learned policy key ('her_iql', 'halo_td3bc', ...).
+      robot: the robot preset.
+      dwa_config: `DWAConfig` of the planners.
+      dt: control step (s), for the expert's safety layer.
+      encoder: images uint8 (B, S, S, 3) -> features (B, P, D) (learned methods and HALO+DWA).
+      act: features (B, P, D), goal (B, 2) polar -> physical actions (B, 2) (learned policies).
+      score: features (B, P, D), actions (B, A, 2) physical -> HALO rewards (B, A) (HALO+DWA).
+    Returns:
+      (policy, uses_camera).
+    """
+    from halo_jax.planning.dwa import DWAConfig, make_dwa, make_halo_dwa
+    from halo_jax.sim.lidar import LidarConfig, scan_angles
+
+    dwa_config = dwa_config or DWAConfig()
+    if method == "expert":
+        from halo_jax.sim.expert import make_expert_policy
+
+        return make_expert_policy(robot, dt=dt), False
+
+    def planner_state(obs):
+        # The planner works in the robot frame: pose at the origin, goal as observed.
+        return jnp.concatenate([jnp.zeros(3, jnp.float32), obs.velocity.astype(jnp.float32)])
+
+    if method == "dwa":
+        step = make_dwa(dwa_config, robot, scan_angles(LidarConfig()))
+
+        def dwa_policy(obs, carry):
+            action, _ = step(planner_state(obs), obs.scan, obs.goal)
+            return action, carry
+
+        return dwa_policy, False
+    if encoder is None:
+        raise ValueError(f"method {method}: needs the encoder")
+    if method == "halo_dwa":
+        if score is None:
+            raise ValueError("method halo_dwa: needs the reward scorer")
+
+        def reward_fn(image, actions):
+            feats = encoder(image[None])
+            return score(feats, actions[None])[0]
+
+        step = make_halo_dwa(dwa_config, robot, reward_fn)
+
+        def halo_dwa_policy(obs, carry):
+            action, _ = step(planner_state(obs), obs.image, obs.goal)
+            return action, carry
+
+        return halo_dwa_policy, True
+    if act is None:
+        raise ValueError(f"method {method}: needs the policy")
+
+    def learned_policy(obs, carry):
+        feats = encoder(obs.image[None])
+        action = act(feats, polar_goal(obs.goal)[None])[0]
+        return action, carry
+
+    return learned_policy, True
+
+
+def run_method(policy: Callable, worlds, carries, key, config):
+    """All trials of one method in one jitted, vmapped closed loop.
+
+    Returns host arrays: path (N, T+1, 2) robot positions (frozen after the end), reached (N,),
+    collided (N,), steps (N,) and time_s (N,) (time at the end, or the limit).
+    """
+    from halo_jax.sim.loop import run_trials
+
+    final, trace, _ = run_trials(policy, worlds, carries, key, config)
+    path = jnp.concatenate([trace.pose[:, :, :2], final.robot.pose[:, None, :2]], axis=1)
+    steps = np.asarray(final.step)
+    return {"path": np.asarray(path, np.float32), "reached": np.asarray(final.reached),
+            "collided": np.asarray(final.collided), "steps": steps,
+            "time_s": steps.astype(np.float64) * config.dt}
+
+
+@jax.jit
+def _pair_metrics(path, expert_path):
+    from halo_jax.metrics import discrete_frechet, normalized_trajectory_length
+
+    return (jax.vmap(normalized_trajectory_length)(path, expert_path),
+            jax.vmap(discrete_frechet)(path, expert_path))
+
+
+def trial_metrics(run: dict, expert: dict) -> dict:
+    """Per-trial success, normalised length and Frechet distance vs the expert of the same trial."""
+    norm, fr = _pair_metrics(jnp.asarray(run["path"]), jnp.asarray(expert["path"]))
+    success = np.asarray(run["reached"]) & ~np.asarray(run["collided"])
+    return {"success": success, "norm_length": np.asarray(norm, np.float64), "frechet": np.asarray(fr, np.float64)}
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalResult:
+    """Per-trial metrics of every (scenario, method); `table()` gives Table 1's cells."""
+
+    scenarios: tuple[str, ...]
+    trials: int
+    metrics: dict  # method -> {"success", "norm_length", "frechet"} arrays (S * trials,)
+
+    def table(self) -> dict:
+        from halo_jax.benchmark.table import SCENARIOS
+
+        return summarise(self.metrics, self.scenarios, self.trials, SCENARIOS)
+
+
+def summarise(metrics: dict, scenarios, trials: int, table_keys) -> dict:
+    """{table scenario key: {method: MethodResult}} from per-trial metrics (scenario-major rows)."""
+    from halo_jax.benchmark.table import MethodResult
+
+    out: dict = {}
+    for s, key in enumerate(table_keys[: len(scenarios)]):
+        sl = slice(s * trials, (s + 1) * trials)
+        cells = {}
+        for method, m in metrics.items():
+            if method == "expert":
+                continue
+            nl = np.asarray(m["norm_length"])[sl]
+            fr = np.asarray(m["frechet"])[sl]
+            cells[method] = MethodResult(success=float(100.0 * np.mean(np.asarray(m["success"])[sl])),
+                                         norm_length=float(np.mean(nl)) if np.all(np.isfinite(nl)) else math.nan,
+                                         frechet=float(np.mean(fr)), trials=int(trials))
+        out[key] = cells
+    return out

@@ -1,0 +1,271 @@
+"""Frozen benchmark presets: `tiny` (the test suite), `demo` (`make demo`) and `paper`.
+
+A preset fixes every size and seed of the whole pipeline (`halo_jax.benchmark.pipeline`): how many
+training drives are simulated, the encoder and its input size, the reward model and its
+training, the offline-RL runs, the planners and the closed-loop evaluation. All presets run the
+SAME code paths; they differ only in sizes.
+
+Camera consistency (one camera, three places):
+
+* features are computed on the encoder's view of the preset camera: DINOv2's eval transform
+  (short side resized to `resize_px`, centre crop `image_px`; 256 / 224 for the paper), i.e.
+  `CameraConfig.encoder_view(image_px, resize_px)`;
+* the recorded bag frames are the preset camera scaled to keep its aspect with short side
+  `resize_px` (`CameraConfig.resized(...)`), so the feature stage's eval transform is exactly
+  a centre crop of them;
+* the closed loop renders `encoder_view(image_px, resize_px)` directly (the same pixels as the
+  crop), and the reward model's trajectory masks use that same camera.
+
+`demo` is sized by measurement to finish within 15 minutes on a 2-core CPU (see
+docs/benchmark.md for the stage times); it uses the built-in `patchproj` encoder at 112 px
+(64 patches) and a one-layer reward model. `paper` uses DINOv2 ViT-S/14 at 224 px and the
+paper's model and training sizes; it needs the weights file (`--weights`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from halo_jax.data.extract import ExtractConfig
+from halo_jax.errors import InputError
+from halo_jax.geometry import CameraConfig
+from halo_jax.losses import LossWeights
+from halo_jax.nn.policy import ActionScale, NetworkConfig
+from halo_jax.nn.reward_model import ActionGridConfig, RewardModelConfig
+from halo_jax.planning.dwa import DWAConfig
+from halo_jax.reward.dataset import DatasetConfig
+from halo_jax.reward.train import TrainConfig as RewardTrainConfig
+from halo_jax.rl.transitions import TransitionConfig
+from halo_jax.rl.train import TrainConfig as RLTrainConfig
+from halo_jax.robots import RobotConfig
+
+__all__ = ["DriveConfig", "EvalConfig", "BenchmarkPreset", "PRESETS", "get_preset", "preset_names"]
+
+METHODS = ("dwa", "her_td3bc", "her_iql", "halo_td3bc", "halo_iql", "halo_dwa")
+
+
+@dataclasses.dataclass(frozen=True)
+class DriveConfig:
+    """The simulated training drives (the "SCAND-style" recordings).
+
+    Attributes:
+      families: training world families, cycled over the drives (ours: all four of the
+        simulator's training families; the evaluation scenarios are never driven in training).
+      expert_drives: expert ("teleoperator") drives (count).
+      danger_drives: careless drives heading at an obstacle, cut before the collision (count).
+      seed: first world seed; drive i uses seed + i (ours).
+      dt: simulation and recording step (s; ours: 0.2, the appendix's 5 Hz control rate, so
+        every recorded frame survives extraction at 5 Hz).
+      max_steps: drive length cap (steps).
+      danger_keep_s: a danger run keeps frames until its held action would collide within this
+        (s; ours: 1.0, see `halo_jax.sim.expert.cut_danger_trace`).
+      frame_noise: render the recorded frames with the world's sensor noise (ours: True).
+    """
+
+    families: tuple[str, ...] = ("sidewalk", "plaza", "corridor", "street")
+    expert_drives: int = 16
+    danger_drives: int = 8
+    seed: int = 1000
+    dt: float = 0.2
+    max_steps: int = 200
+    danger_keep_s: float = 1.0
+    frame_noise: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """The closed-loop evaluation (the paper's Table 1 protocol in the simulator).
+
+    Attributes:
+      scenarios: evaluation world families, in Table 1's order (never seen in training).
+      trials: trials per (method, scenario) (paper: 10).
+      world_seed: seed of each scenario's layout (ours: 0; the layout is fixed per scenario, as
+        a real test site is).
+      seed: seed of the per-trial randomisation (start pose, pedestrians) and sensor noise.
+      dt: control and simulation step (s; ours: 0.2, the appendix's 5 Hz).
+      time_limit_s: a trial fails if the goal is not reached by then (s; ours).
+      start_jitter_m: start position jitter, uniform in +- this per axis (m; ours).
+      start_jitter_rad: start heading jitter (rad; ours).
+      ped_jitter_m: pedestrian start position jitter, per axis (m; ours).
+      ped_speed_jitter: pedestrian preferred-speed factor in 1 +- this (ours).
+      goal_radius_m: arrival radius (m; ours: 0.5).
+      methods: methods evaluated (keys of `halo_jax.benchmark.table.METHODS`).
+    """
+
+    scenarios: tuple[str, ...] = ("eval_crosswalk", "eval_lowlight", "eval_glass_hallway")
+    trials: int = 10
+    world_seed: int = 0
+    seed: int = 7
+    dt: float = 0.2
+    time_limit_s: float = 50.0
+    start_jitter_m: float = 0.4
+    start_jitter_rad: float = 0.25
+    ped_jitter_m: float = 1.0
+    ped_speed_jitter: float = 0.25
+    goal_radius_m: float = 0.5
+    methods: tuple[str, ...] = METHODS
+
+    @property
+    def max_steps(self) -> int:
+        return int(math.ceil(self.time_limit_s / self.dt - 1e-9))
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchmarkPreset:
+    """Every setting of one benchmark run.
+
+    Attributes:
+      name: preset name.
+      seed: master seed (reward-model and policy initialisation; ours: 0).
+      robot: robot preset name (SCAND's Jackal).
+      encoder: 'patchproj' (built-in, no weights) or a DINOv2 name ('dinov2_vits14': paper).
+      image_px: side of the encoder's input crop (px; paper: 224).
+      resize_px: short side before the crop (px; paper: 256, DINOv2's eval transform).
+      drives, extract: training data (`DriveConfig`, `ExtractConfig`).
+      reward: reward-model training (`halo_jax.reward.train.TrainConfig`, model included).
+      transitions: hindsight goals and relabelling (`TransitionConfig`).
+      networks: policy / V / Q shapes (`NetworkConfig`).
+      iql, td3bc: offline-RL loop settings (`halo_jax.rl.train.TrainConfig`), one per algorithm.
+      dwa: the DWA and HALO+DWA planners (`DWAConfig`).
+      eval: the closed-loop evaluation (`EvalConfig`).
+      feature_batch: frames per encoder call in the feature stage.
+      heatmap_frames: frames drawn with reward heat-maps in the report.
+    """
+
+    name: str
+    seed: int
+    robot: str
+    encoder: str
+    image_px: int
+    resize_px: int
+    drives: DriveConfig
+    extract: ExtractConfig
+    reward: RewardTrainConfig
+    transitions: TransitionConfig
+    networks: NetworkConfig
+    iql: RLTrainConfig
+    td3bc: RLTrainConfig
+    dwa: DWAConfig
+    eval: EvalConfig
+    feature_batch: int = 16
+    heatmap_frames: int = 4
+
+    # --- the one camera, three views (module docstring)
+    @property
+    def base_camera(self) -> CameraConfig:
+        return CameraConfig.preset(RobotConfig.preset(self.robot).camera)
+
+    @property
+    def record_camera(self) -> CameraConfig:
+        """The bag frames: the preset camera scaled (aspect kept) to short side `resize_px`."""
+        cam = self.base_camera
+        if cam.height <= cam.width:
+            w, h = int(self.resize_px * cam.width / cam.height), self.resize_px
+        else:
+            w, h = self.resize_px, int(self.resize_px * cam.height / cam.width)
+        return cam.resized(w, h)
+
+    @property
+    def encoder_camera(self) -> CameraConfig:
+        """The encoder's input view (features, closed-loop renders, trajectory masks)."""
+        return self.base_camera.encoder_view(self.image_px, self.resize_px)
+
+    @property
+    def robot_config(self) -> RobotConfig:
+        return RobotConfig.preset(self.robot)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _model(image_px: int, encoder: str, *, feature_dim: int = 384, **kw) -> RewardModelConfig:
+    """A reward-model config whose patch grid and mask grid match an `image_px` input of /14 patches."""
+    grid = image_px // 14
+    return RewardModelConfig(num_patches=grid * grid, feature_dim=feature_dim, mask_hw=(2 * grid, 2 * grid),
+                             image_size=image_px, encoder=encoder, **kw)
+
+
+def _jackal_scale() -> ActionScale:
+    return ActionScale.from_robot(RobotConfig.jackal())
+
+
+def _tiny() -> BenchmarkPreset:
+    image = 56
+    model = _model(image, "patchproj", d_model=32, num_layers=1, num_heads=2, mlp_dim=64, head_hidden=(32, 32))
+    trunk = _model(image, "patchproj", d_model=32, num_layers=1, num_heads=2, mlp_dim=64, head_hidden=(32, 32),
+                   transformer_dropout=0.0, head_dropout=0.0)
+    return BenchmarkPreset(
+        name="tiny", seed=0, robot="jackal", encoder="patchproj", image_px=image, resize_px=64,
+        drives=DriveConfig(expert_drives=4, danger_drives=2, max_steps=40),
+        extract=ExtractConfig(rate_hz=5.0, gap_s=0.5),
+        reward=RewardTrainConfig(model=model, data=DatasetConfig(val_fraction=0.2, seed=0), batch_size=64, epochs=2,
+                                 warmup_epochs=1, t0_epochs=2, patience_epochs=2, eval_batch_size=64,
+                                 checkpoint_every=10_000, plot_every=1, learning_rate=1e-3),
+        transitions=TransitionConfig(robot="jackal", hold_frames=(5, 20), seed=0),
+        networks=NetworkConfig(trunk=trunk, hidden=(32, 32), action_scale=_jackal_scale()),
+        iql=RLTrainConfig(algo="iql", steps=40, batch_size=32, updates_per_call=20, eval_every=20,
+                          checkpoint_every=40),
+        td3bc=RLTrainConfig(algo="td3bc", steps=40, batch_size=32, updates_per_call=20, eval_every=20,
+                            checkpoint_every=40),
+        dwa=DWAConfig(),
+        eval=EvalConfig(trials=2, time_limit_s=6.0),
+        feature_batch=16, heatmap_frames=2,
+    )
+
+
+def _demo() -> BenchmarkPreset:
+    image = 112
+    kw = dict(d_model=128, num_layers=1, num_heads=4, mlp_dim=256, head_hidden=(128, 128))
+    model = _model(image, "patchproj", **kw)
+    trunk = _model(image, "patchproj", **kw, transformer_dropout=0.0, head_dropout=0.0)
+    return BenchmarkPreset(
+        name="demo", seed=0, robot="jackal", encoder="patchproj", image_px=image, resize_px=128,
+        drives=DriveConfig(expert_drives=16, danger_drives=8, max_steps=200),
+        extract=ExtractConfig(rate_hz=5.0, gap_s=0.5),
+        reward=RewardTrainConfig(model=model, data=DatasetConfig(val_fraction=0.2, seed=0), batch_size=128,
+                                 epochs=30, warmup_epochs=2, t0_epochs=10, patience_epochs=12, eval_batch_size=256,
+                                 checkpoint_every=100_000, plot_every=5, learning_rate=5e-4),
+        transitions=TransitionConfig(robot="jackal", seed=0),
+        networks=NetworkConfig(trunk=trunk, hidden=(256, 256), action_scale=_jackal_scale()),
+        iql=RLTrainConfig(algo="iql", steps=3000, batch_size=128, updates_per_call=100, eval_every=500,
+                          checkpoint_every=3000),
+        td3bc=RLTrainConfig(algo="td3bc", steps=3000, batch_size=128, updates_per_call=100, eval_every=500,
+                            checkpoint_every=3000),
+        dwa=DWAConfig(),
+        eval=EvalConfig(trials=10, time_limit_s=50.0),
+        feature_batch=32, heatmap_frames=4,
+    )
+
+
+def _paper() -> BenchmarkPreset:
+    image = 224
+    model = _model(image, "dinov2_vits14")  # the paper's sizes: 2 layers, 6 heads, d 384, head 256-256
+    trunk = dataclasses.replace(model, transformer_dropout=0.0, head_dropout=0.0)
+    return BenchmarkPreset(
+        name="paper", seed=0, robot="jackal", encoder="dinov2_vits14", image_px=image, resize_px=256,
+        drives=DriveConfig(expert_drives=200, danger_drives=60, max_steps=300),
+        extract=ExtractConfig(rate_hz=5.0, gap_s=0.5),
+        reward=RewardTrainConfig(model=model, data=DatasetConfig(val_fraction=0.2, seed=0)),  # paper: 200 epochs, bs 256
+        transitions=TransitionConfig(robot="jackal", seed=0),
+        networks=NetworkConfig(trunk=trunk, action_scale=_jackal_scale()),
+        iql=RLTrainConfig(algo="iql", steps=100_000),
+        td3bc=RLTrainConfig(algo="td3bc", steps=100_000),
+        dwa=DWAConfig(),
+        eval=EvalConfig(trials=10, time_limit_s=60.0),
+        feature_batch=16, heatmap_frames=6,
+    )
+
+
+PRESETS = {"tiny": _tiny, "demo": _demo, "paper": _paper}
+
+
+def preset_names() -> tuple[str, ...]:
+    return tuple(PRESETS)
+
+
+def get_preset(name: str) -> BenchmarkPreset:
+    """The frozen preset called `name` ('tiny', 'demo' or 'paper')."""
+    if name not in PRESETS:
+        raise InputError(f"--preset: unknown preset {name!r}; expected one of {', '.join(PRESETS)}")
+    return PRESETS[name]()

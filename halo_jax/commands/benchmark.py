@@ -1,0 +1,34 @@
+"""`halo-jax benchmark [--preset demo|paper|tiny] [--out results/RUN]`: the whole pipeline, Table 1."""
+
+from __future__ import annotations
+
+PRESET_NAMES = ("demo", "paper", "tiny")  # kept here so registering does not import the presets (JAX)
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "benchmark", help="simulate drives, learn the HALO reward and policies, evaluate closed loop (Table 1)",
+        description="Run the whole pipeline on simulated SCAND-style data: drives recorded as ROS 1 bags -> "
+                    "extract -> oracle answers -> features -> reward model -> relabel -> IQL / TD3-BC on the "
+                    "HALO and the hand-engineered rewards -> closed-loop evaluation in three unseen scenarios. "
+                    "Writes table.md / table.csv beside the paper's Table 1, plots, heat-maps, curves, bundles "
+                    "and manifest.json into --out. Rerunning with the same --out resumes: finished stages "
+                    "are skipped.")
+    p.add_argument("--preset", default="demo", choices=PRESET_NAMES,
+                   help="sizes of every stage: demo (make demo, <= 15 min on 2 CPU cores), paper (the paper's "
+                        "sizes, DINOv2 ViT-S/14; needs --weights), tiny (the test suite)")
+    p.add_argument("--out", default=None, help="run directory (default results/<preset>)")
+    p.add_argument("--weights", default=None,
+                   help="DINOv2 weights file (.pth or model.safetensors) for the paper preset")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from halo_jax.benchmark.pipeline import run_benchmark
+    from halo_jax.benchmark.presets import get_preset
+
+    preset = get_preset(args.preset)
+    out = args.out or f"results/{preset.name}"
+    run_benchmark(preset, out, weights=args.weights, progress=not args.no_progress)
+    return 0
