@@ -29,7 +29,6 @@ import numpy as np
 from flax import struct
 
 from halo_jax.robots import RobotConfig
-from halo_jax.sim import world as W
 from halo_jax.sim.dynamics import _rect_circle_gap, footprint_clearance
 
 __all__ = ["ExpertConfig", "ExpertCarry", "plan_costs", "cost_to_go", "expert_init", "make_expert_policy", "run_expert", "run_danger",
