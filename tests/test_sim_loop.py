@@ -114,3 +114,21 @@ def test_visuals_write_png_and_gif(tmp_path):
     frames = np.zeros((6, 24, 24, 3), np.uint8)
     save_episode_gif(tmp_path / "ep.gif", w, frames, poses, ped_tracks=peds, every=2)
     assert (tmp_path / "ep.gif").read_bytes()[:6] in (b"GIF89a", b"GIF87a")
+
+
+def test_run_trials_compiles_once_per_policy_and_config():
+    from halo_jax.sim.loop import run_trials
+
+    traces = []
+
+    def policy(obs, carry):
+        traces.append(1)  # runs at trace time only
+        return jnp.stack([0.5, 0.0]), carry
+
+    cfg = SimConfig(camera=None, max_steps=5)
+    ws = W.stack_worlds([_empty(), _empty(start=(3.0, 5.0, 0.0))])
+    a = run_trials(policy, ws, jnp.zeros(2), jax.random.key(0), cfg)
+    b = run_trials(policy, ws, jnp.zeros(2), jax.random.key(1), cfg)
+    assert len(traces) == 1
+    np.testing.assert_allclose(np.asarray(a[0].robot.pose), np.asarray(b[0].robot.pose))
+    assert np.asarray(a[0].robot.pose)[1, 0] > 3.0

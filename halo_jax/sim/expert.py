@@ -21,6 +21,7 @@ action (reduced speed, sharp turn).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -347,6 +348,13 @@ def cut_danger_trace(collision_in: np.ndarray, active: np.ndarray, keep_s: float
 # ----------------------------------------------------------------------------- trials
 
 
+def _check_robot(robot, sim_config):
+    if sim_config.robot != robot:
+        from halo_jax.errors import InputError
+
+        raise InputError(f"sim_config.robot: {sim_config.robot.name} differs from the expert's robot {robot.name}")
+
+
 def run_expert(worlds, key, robot: RobotConfig, sim_config=None, config: ExpertConfig = ExpertConfig()):
     """The expert's drive in every stacked world (one jitted, vmapped closed loop).
 
@@ -358,17 +366,25 @@ def run_expert(worlds, key, robot: RobotConfig, sim_config=None, config: ExpertC
       (final SimState, Trace), leading axis N; the expert trajectory of trial i is
       `trace.pose[i][trace.active[i]]`.
     """
-    from halo_jax.sim.loop import SimConfig, make_episode
+    from halo_jax.sim.loop import SimConfig
 
     sim_config = sim_config or SimConfig(robot=robot, camera=None)
+    _check_robot(robot, sim_config)
     n = worlds.start.shape[0]
+    return _expert_runner(robot, sim_config, config)(worlds, jax.random.split(key, n))
+
+
+@functools.lru_cache(maxsize=16)
+def _expert_runner(robot, sim_config, config):
+    """One compiled runner per (robot, sim config, expert config): repeated calls do not retrace."""
+    from halo_jax.sim.loop import make_episode
 
     def one(world, k):
         carry = expert_init(world, robot, config)
         final, trace, _ = make_episode(make_expert_policy(robot, config, sim_config.dt), sim_config)(world, carry, k)
         return final, trace
 
-    return jax.jit(jax.vmap(one))(worlds, jax.random.split(key, n))
+    return jax.jit(jax.vmap(one))
 
 
 def run_danger(worlds, key, robot: RobotConfig, sim_config=None, keep_s: float = 1.0, speed: float = 1.0):
@@ -382,6 +398,7 @@ def run_danger(worlds, key, robot: RobotConfig, sim_config=None, keep_s: float =
     from halo_jax.sim.oracle import time_to_collision
 
     sim_config = sim_config or SimConfig(robot=robot, camera=None, max_steps=120)
+    _check_robot(robot, sim_config)
     n = worlds.start.shape[0]
 
     def one(world, k):

@@ -12,6 +12,7 @@ After the episode ends (goal reached, collision or time-out) the state is frozen
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Callable, Optional
 
 import jax
@@ -175,5 +176,10 @@ def run_trials(policy: Callable, worlds, policy_carries, key, config: SimConfig 
       (final SimState, Trace, carries), each with a leading axis N.
     """
     n = worlds.start.shape[0]
-    fn = jax.jit(jax.vmap(make_episode(policy, config)))
-    return fn(worlds, policy_carries, jax.random.split(key, n))
+    return _trial_runner(policy, config)(worlds, policy_carries, jax.random.split(key, n))
+
+
+@functools.lru_cache(maxsize=32)
+def _trial_runner(policy, config):
+    """One compiled runner per (policy, config), so repeated calls do not retrace."""
+    return jax.jit(jax.vmap(make_episode(policy, config)))
