@@ -15,10 +15,11 @@ from typing import Callable
 WORKLOAD_MODULES = [
     "halo_jax.geometry_bench",
     "halo_jax.encoder_bench",
+    "halo_jax.rl_bench",
     "halo_jax.extract_bench",
     "halo_jax.sim_bench",
     "halo_jax.planning_bench",
-    "halo_jax.rl_bench",
+    "halo_jax.reward_bench",
 ]
 
 _WORKLOADS: dict[str, Callable[[], dict]] = {}

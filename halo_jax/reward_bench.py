@@ -1,0 +1,109 @@
+"""Benchmark workloads of the reward model: training step, inference, vmapped sweep.
+
+FLOP counts come from XLA: `jax.jit(f).lower(...).compile().cost_analysis()['flops']`.
+"""
+
+from __future__ import annotations
+
+from halo_jax.bench import median, percentile, time_calls, workload
+
+
+def _flops(compiled) -> float:
+    ca = compiled.cost_analysis()
+    if isinstance(ca, (list, tuple)):
+        ca = ca[0] if ca else {}
+    return float((ca or {}).get("flops", float("nan")))
+
+
+def _batch(b: int, seed: int = 0):
+    import jax.numpy as jnp
+    import numpy as np
+
+    from halo_jax.reward.dataset import preference_targets
+
+    rng = np.random.default_rng(seed)
+    refs = np.stack([rng.uniform(0.3, 1.5, b), rng.uniform(-0.8, 0.8, b)], -1)
+    answers = rng.random((b, 5)) < 0.5
+    answers[:, 4] = False
+    acts, ranks, targets = preference_targets(refs, answers)
+    return {"features": jnp.asarray(rng.normal(size=(b, 256, 384)).astype(np.float16)),
+            "actions": jnp.asarray(acts), "rankings": jnp.asarray(ranks), "targets": jnp.asarray(targets)}
+
+
+@workload("reward_train_step")
+def bench_train_step() -> dict:
+    """Reward-model training step, B = 64 frames x 25 actions, masks in-graph, dropout on -> frames/s."""
+    import jax
+
+    from halo_jax.reward.train import TrainConfig, default_hparams, make_functions
+
+    cfg = TrainConfig(batch_size=64)
+    batch = _batch(64)
+    fns = make_functions(cfg, 64, 0)
+    state = jax.jit(fns.init)(jax.random.key(0), default_hparams(cfg), batch)
+    key = fns.step_key(jax.random.key(1), 0)
+    step = jax.jit(fns.step)
+    flops = _flops(step.lower(state, batch, key).compile())
+    times = time_calls(lambda s: step(s, batch, key)[1], state, warmup=1, repeats=3)
+    t = median(times)
+    return {"value": 64 / t, "unit": "frames/s", "shapes": {"features": [64, 256, 384], "actions": [64, 25, 2]},
+            "median_s": t, "gflop_per_step": flops / 1e9, "gflop_s": flops / t / 1e9,
+            "dropout_rng": cfg.dropout_rng}
+
+
+@workload("reward_infer")
+def bench_infer() -> dict:
+    """Reward-model inference, 1 frame x 25 actions, eval mode -> ms p50."""
+    import jax
+    import jax.numpy as jnp
+
+    from halo_jax.nn.reward_model import RewardModel
+
+    model = RewardModel()
+    batch = _batch(1)
+    params = jax.jit(model.init)(jax.random.key(0), batch["features"], batch["actions"])
+
+    @jax.jit
+    def score(params, f, a):
+        return model.apply(params, f, a, train=False)
+
+    flops = _flops(score.lower(params, batch["features"], batch["actions"]).compile())
+    times = time_calls(score, params, batch["features"], batch["actions"], warmup=3, repeats=30)
+    p50 = percentile(times, 50)
+    return {"value": p50 * 1e3, "unit": "ms p50", "shapes": {"features": [1, 256, 384], "actions": [1, 25, 2]},
+            "p90_ms": percentile(times, 90) * 1e3, "gflop": flops / 1e9, "gflop_s": flops / p50 / 1e9}
+
+
+@workload("sweep")
+def bench_sweep() -> dict:
+    """8 configurations x 50 steps at B = 16 (small model: d 64, 1 layer): one vmapped program vs 8 sequential runs -> speedup."""
+    import time
+
+    import jax
+    import jax.numpy as jnp
+
+    from halo_jax.nn.reward_model import RewardModelConfig
+    from halo_jax.reward.sweep import stack_runs, sweep_grid
+    from halo_jax.reward.train import TrainConfig, make_train
+
+    model = RewardModelConfig(d_model=64, num_heads=2, num_layers=1, mlp_dim=128, head_hidden=(64, 64))
+    cfg = TrainConfig(model=model, batch_size=16, epochs=1, warmup_epochs=0, eval_batch_size=16)
+    data = {"train": _batch(16 * 50, 1), "val": _batch(16, 2)}
+    train = make_train(cfg, data)
+    runs = sweep_grid(cfg, [1e-4, 2e-4, 4e-4, 8e-4], [1.0, 2.0], [0])
+    keys, hp = stack_runs(cfg, runs)
+    vm = jax.jit(jax.vmap(train))
+    one = jax.jit(train)
+    vflops = _flops(vm.lower(keys, hp).compile())
+    jax.block_until_ready(vm(keys, hp))
+    jax.block_until_ready(one(keys[0], jax.tree.map(lambda x: x[0], hp)))
+    t0 = time.perf_counter()
+    jax.block_until_ready(vm(keys, hp))
+    t_vmap = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for i in range(len(runs)):
+        jax.block_until_ready(one(keys[i], jax.tree.map(lambda x, i=i: x[i], hp)))
+    t_seq = time.perf_counter() - t0
+    return {"value": t_seq / t_vmap, "unit": "x speedup", "shapes": {"configs": len(runs), "steps": 50, "batch": 16,
+            "model": "d_model 64, 1 layer, 2 heads"}, "vmapped_s": t_vmap, "sequential_s": t_seq,
+            "gflop": vflops / 1e9, "gflop_s_vmapped": vflops / t_vmap / 1e9}
