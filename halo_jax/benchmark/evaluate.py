@@ -38,7 +38,8 @@ import numpy as np
 
 from halo_jax.robots import RobotConfig
 
-__all__ = ["trial_worlds", "evaluation_worlds", "sim_config", "make_policy", "run_method", "trial_metrics",
+__all__ = ["trial_worlds", "evaluation_worlds", "sim_config", "make_policy", "run_method", "trial_record",
+           "trial_metrics",
            "summarise", "polar_goal", "EvalResult"]
 
 
@@ -178,6 +179,11 @@ def run_method(policy: Callable, worlds, carries, key, config):
     from halo_jax.sim.loop import run_trials
 
     final, trace, _ = run_trials(policy, worlds, carries, key, config)
+    return trial_record(final, trace, config)
+
+
+def trial_record(final, trace, config) -> dict:
+    """Host arrays of a batch of finished trials (see `run_method`)."""
     path = jnp.concatenate([trace.pose[:, :, :2], final.robot.pose[:, None, :2]], axis=1)
     steps = np.asarray(final.step)
     return {"path": np.asarray(path, np.float32), "reached": np.asarray(final.reached),

@@ -188,11 +188,9 @@ def _key(seed: int, *fold: int):
 def stage_simulate(ctx: BenchmarkContext) -> dict:
     """Expert and danger drives in the training families, each recorded as a ROS 1 Jackal bag."""
     import jax
-    import jax.numpy as jnp
 
-    from halo_jax.sim.expert import cut_danger_trace, danger_init, expert_init, make_danger_policy, make_expert_policy
-    from halo_jax.sim.loop import SimConfig, run_trials
-    from halo_jax.sim.oracle import OracleConfig, time_to_collision
+    from halo_jax.sim.expert import run_danger, run_expert
+    from halo_jax.sim.loop import SimConfig
     from halo_jax.sim.record import record_drive
     from halo_jax.sim.world import TRAIN_FAMILIES, make_world, stack_worlds, unstack_world
 
@@ -214,29 +212,16 @@ def stage_simulate(ctx: BenchmarkContext) -> dict:
                 continue
             worlds = stack_worlds([make_world(fam, seed) for _, fam, seed in rows])
             if kind == "expert":
-                policy = make_expert_policy(robot, dt=d.dt)
-                carries = jax.jit(jax.vmap(lambda w: expert_init(w, robot)))(worlds)
+                final, trace = run_expert(worlds, _key(p.seed, 2), robot, cfg)
+                n_keep = np.asarray(trace.active).sum(-1)
+                reached, collided = np.asarray(final.reached), np.asarray(final.collided)
             else:
-                policy = make_danger_policy(robot)
-                keys = jax.random.split(_key(p.seed, 1), len(rows))
-                carries = jax.jit(jax.vmap(lambda w, k: danger_init(w, k, robot)))(worlds, keys)
-            final, trace, _ = run_trials(policy, worlds, carries, _key(p.seed, 2 if kind == "expert" else 3), cfg)
-            active = np.asarray(trace.active)
-            if kind == "danger":
-                oc = OracleConfig()
-                ttc_fn = jax.jit(jax.vmap(jax.vmap(
-                    lambda w, pose, a, pp, pv: time_to_collision(w, pose, a, pp, pv, robot, oc),
-                    in_axes=(None, 0, 0, 0, 0)), in_axes=(0, 0, 0, 0, 0)))
-                ttc = np.asarray(ttc_fn(worlds, trace.pose, trace.action, trace.ped_pos, trace.ped_vel))
+                trace, n_keep = run_danger(worlds, _key(p.seed, 3), robot, cfg, keep_s=d.danger_keep_s)
+                reached = collided = np.zeros(len(rows), bool)  # cut before the collision
             for r, (i, fam, seed) in enumerate(rows):
-                if kind == "danger":
-                    n = cut_danger_trace(ttc[r], active[r], keep_s=d.danger_keep_s, dt=d.dt)
-                else:
-                    n = int(active[r].sum())
-                drives.append({"index": i, "kind": kind, "family": fam, "seed": seed, "steps": int(n),
+                drives.append({"index": i, "kind": kind, "family": fam, "seed": seed, "steps": int(n_keep[r]),
                                "world": unstack_world(worlds, r), "trace": jax.tree.map(lambda x: x[r], trace),
-                               "reached": bool(np.asarray(final.reached)[r]),
-                               "collided": bool(np.asarray(final.collided)[r])})
+                               "reached": bool(reached[r]), "collided": bool(collided[r])})
             advance()
     drives.sort(key=lambda x: x["index"])
     kept = [dr for dr in drives if dr["steps"] >= 2]
@@ -352,8 +337,8 @@ def stage_reward(ctx: BenchmarkContext) -> dict:
         best = min((h for h in hist if "val/loss/total" in h), key=lambda h: h["val/loss/total"], default=None)
         meta = {"source": "halo-jax benchmark", "preset": p.name, "epochs_run": len(hist),
                 "best_epoch": int(state.best_epoch), "best_val_loss": float(state.best_val),
-                "val_top1": None if best is None else best.get("val/top1"),
-                "val_kendall_tau": None if best is None else best.get("val/kendall_tau")}
+                "val_top1": None if best is None else best.get("val/rank/top1"),
+                "val_kendall_tau": None if best is None else best.get("val/rank/kendall_tau")}
         export_reward(tmp / "reward.msgpack", state.best_params, cfg.model, camera=p.encoder_camera,
                       grid=cfg.data.grid, meta=meta)
         _write_json(tmp / "summary.json", {"dataset": ds.summary(), **meta,
@@ -467,7 +452,7 @@ def stage_evaluate(ctx: BenchmarkContext) -> dict:
 
     from halo_jax.benchmark import evaluate as E
     from halo_jax.export import load_policy, load_reward
-    from halo_jax.sim.expert import expert_init
+    from halo_jax.sim.expert import run_expert
     from halo_jax.sim.world import save_world
 
     p = ctx.preset
@@ -488,13 +473,12 @@ def stage_evaluate(ctx: BenchmarkContext) -> dict:
                 score = load_reward(ctx.path("bundles", "reward.msgpack")).score
             policy, camera = E.make_policy(m, robot=robot, dwa_config=p.dwa, dt=ev.dt, encoder=encoder, act=act,
                                            score=score)
-            if m == "expert":
-                carries = jax.jit(jax.vmap(lambda w: expert_init(w, robot)))(worlds)
-            else:
-                carries = np.zeros((n,), np.float32)
             cfg = E.sim_config(ev, robot, p.encoder_camera if camera else None)
             t0 = time.perf_counter()
-            runs[m] = E.run_method(policy, worlds, carries, key, cfg)
+            if m == "expert":
+                runs[m] = E.trial_record(*run_expert(worlds, key, robot, cfg), cfg)
+            else:
+                runs[m] = E.run_method(policy, worlds, np.zeros((n,), np.float32), key, cfg)
             runs[m]["wall_s"] = time.perf_counter() - t0
             advance()
     for m in methods:

@@ -225,7 +225,7 @@ def _demo() -> BenchmarkPreset:
         extract=ExtractConfig(rate_hz=5.0, gap_s=0.5),
         reward=RewardTrainConfig(model=model, data=DatasetConfig(val_fraction=0.2, seed=0), batch_size=128,
                                  epochs=30, warmup_epochs=2, t0_epochs=10, patience_epochs=12, eval_batch_size=256,
-                                 checkpoint_every=100_000, plot_every=5, learning_rate=5e-4),
+                                 checkpoint_every=100_000, plot_every=5, learning_rate=1e-3),
         transitions=TransitionConfig(robot="jackal", seed=0),
         networks=NetworkConfig(trunk=trunk, hidden=(256, 256), action_scale=_jackal_scale()),
         iql=RLTrainConfig(algo="iql", steps=3000, batch_size=128, updates_per_call=100, eval_every=500,

@@ -1,0 +1,245 @@
+"""The benchmark pipeline: the tiny preset end to end, the table's structure, resume, determinism.
+
+The whole tiny pipeline runs once per session (module fixture, a few minutes on 2 CPU cores);
+the resume test reruns its learned half (reward model onwards) in a copy and must reproduce the
+same table bit for bit while skipping the finished stages.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import shutil
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from halo_jax.benchmark import evaluate as E
+from halo_jax.benchmark.pipeline import MARKER_DIR, STAGES, run_benchmark
+from halo_jax.benchmark.presets import get_preset
+from halo_jax.benchmark.table import METHODS, PAPER_TABLE1, SCENARIOS
+
+OURS = ("dwa", "her_td3bc", "her_iql", "halo_td3bc", "halo_iql", "halo_dwa")
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench") / "run"
+    lines: list[str] = []
+    manifest = run_benchmark(get_preset("tiny"), out, progress=False, log=lines.append)
+    return out, manifest, lines
+
+
+# ----------------------------------------------------------------------------- presets and evaluation pieces
+
+
+@pytest.mark.parametrize("name", ["tiny", "demo", "paper"])
+def test_preset_cameras_agree(name):
+    from halo_jax.nn.reward_model import model_camera
+
+    p = get_preset(name)
+    rec = p.record_camera
+    # The recorded frame's short side is resize_px and its aspect the preset camera's, so the
+    # features' eval transform (resize_px, crop image_px) is a pure centre crop of it ...
+    assert rec.height == p.resize_px and rec.width == int(p.resize_px * 1280 / 720)
+    assert rec.center_cropped(p.image_px, resize=p.resize_px) == p.encoder_camera
+    # ... and the reward model's masks and the closed loop's renders use that same view.
+    assert model_camera(p.reward.model) == p.encoder_camera
+    assert model_camera(p.networks.trunk) == p.encoder_camera
+    g = p.image_px // 14
+    assert p.reward.model.num_patches == g * g and p.reward.model.mask_hw == (2 * g, 2 * g)
+    assert p.eval.max_steps * p.eval.dt == pytest.approx(p.eval.time_limit_s)
+
+
+def test_paper_preset_is_the_papers_sizes():
+    p = get_preset("paper")
+    m = p.reward.model
+    assert (p.encoder, p.image_px, p.resize_px) == ("dinov2_vits14", 224, 256)
+    assert (m.num_layers, m.num_heads, m.d_model, m.head_hidden) == (2, 6, 384, (256, 256))
+    assert (p.reward.epochs, p.reward.batch_size, p.reward.learning_rate) == (200, 256, 2e-4)
+    assert p.eval.trials == 10 and len(p.eval.scenarios) == 3
+
+
+def test_polar_goal_hand_values():
+    g = np.asarray(E.polar_goal(jnp.asarray([[3.0, 4.0], [0.0, -2.0]])))
+    np.testing.assert_allclose(g, [[5.0, np.arctan2(4, 3)], [2.0, -np.pi / 2]], rtol=1e-6)
+
+
+def test_trial_worlds_are_seeded_and_randomised():
+    ev = get_preset("tiny").eval
+    a = E.trial_worlds("eval_lowlight", ev)
+    b = E.trial_worlds("eval_lowlight", ev)
+    np.testing.assert_array_equal(np.asarray(a.start), np.asarray(b.start))
+    np.testing.assert_array_equal(np.asarray(a.ped_pos), np.asarray(b.ped_pos))
+    # Same layout, different start and pedestrians per trial.
+    np.testing.assert_array_equal(np.asarray(a.box_center[0]), np.asarray(a.box_center[1]))
+    assert not np.allclose(np.asarray(a.start[0]), np.asarray(a.start[1]))
+    assert not np.allclose(np.asarray(a.ped_pos[0]), np.asarray(a.ped_pos[1]))
+
+
+def test_trial_metrics_against_hand_values():
+    t = np.linspace(0.0, 1.0, 11)
+    expert = np.stack([10 * t, 0 * t], -1)[None]                     # 10 m straight
+    same = expert.copy()
+    detour = np.stack([10 * t, 2.0 * np.sin(np.pi * t)], -1)[None]   # bulges 2 m sideways
+    stopped = np.concatenate([expert[:, :6], np.repeat(expert[:, 5:6], 5, 1)], 1)  # stops at 5 m
+    run = {"path": np.concatenate([same, detour, stopped]).astype(np.float32),
+           "reached": np.array([True, True, False]), "collided": np.array([False, True, False])}
+    ex = {"path": np.repeat(expert, 3, 0).astype(np.float32)}
+    m = E.trial_metrics(run, ex)
+    np.testing.assert_array_equal(m["success"], [True, False, False])  # a collision is no success
+    np.testing.assert_allclose(m["norm_length"][[0, 2]], [1.0, 0.5], rtol=1e-5)
+    seg = np.hypot(np.diff(detour[0, :, 0]), np.diff(detour[0, :, 1])).sum()
+    np.testing.assert_allclose(m["norm_length"][1], seg / 10.0, rtol=1e-5)
+    np.testing.assert_allclose(m["frechet"], [0.0, 2.0, 5.0], atol=1e-5)
+
+
+def test_summarise_makes_table_cells():
+    metrics = {"dwa": {"success": np.array([1, 0, 1, 1], bool), "norm_length": np.array([1.0, 0.5, 2.0, 1.0]),
+                       "frechet": np.array([0.0, 1.0, 2.0, 4.0])}}
+    cells = E.summarise(metrics, ("eval_crosswalk", "eval_lowlight"), 2, SCENARIOS)
+    assert cells["scenario1"]["dwa"].success == 50.0 and cells["scenario2"]["dwa"].success == 100.0
+    assert cells["scenario1"]["dwa"].norm_length == 0.75 and cells["scenario2"]["dwa"].frechet == 3.0
+    assert cells["scenario1"]["dwa"].trials == 2
+
+
+# ----------------------------------------------------------------------------- the whole tiny pipeline
+
+
+def test_tiny_pipeline_writes_everything(tiny_run):
+    out, manifest, lines = tiny_run
+    for stage in STAGES:
+        assert (out / MARKER_DIR / f"{stage}.json").exists(), stage
+        assert manifest["stages"][stage]["wall_s"] >= 0
+    assert manifest["preset"] == "tiny" and manifest["versions"]["jax"]
+    assert manifest["config"]["eval"]["trials"] == 2
+    sim = manifest["stages"]["simulate"]["info"]
+    assert sim["expert_drives"] == 4 and sim["danger_drives"] == 2
+    # Every drive went through a real ROS 1 bag and the extractor.
+    assert len(list((out / "bags").glob("*_Jackal.bag"))) == sim["bags"]
+    assert manifest["stages"]["extract"]["info"]["frames"] == sim["frames"]
+    ans = manifest["stages"]["answer"]["info"]
+    assert ans["frames"] == sim["frames"] and ans["yes_counts"]["danger"] >= 1
+    for name in ("reward", "halo_iql", "halo_td3bc", "her_iql", "her_td3bc"):
+        assert (out / "bundles" / f"{name}.msgpack").stat().st_size > 0
+    for scen in get_preset("tiny").eval.scenarios:
+        assert (out / "plots" / f"trajectories_{scen}.png").stat().st_size > 0
+        assert (out / "plots" / f"trials_{scen}.png").stat().st_size > 0
+    assert list((out / "heatmaps").glob("*.png"))
+    assert (out / "curves" / "reward.png").exists() and (out / "curves" / "halo_iql.png").exists()
+    assert any("results in" in line for line in lines)  # the summary says where to look
+
+
+def test_table_structure(tiny_run):
+    out, _, _ = tiny_run
+    md = (out / "table.md").read_text()
+    assert md.count("\n| ") >= 20
+    rows = list(csv.DictReader(io.StringIO((out / "table.csv").read_text())))
+    expected = [(s, m) for s in SCENARIOS for m in METHODS if m in OURS or m in PAPER_TABLE1[s]]
+    assert [(r["scenario"], r["method"]) for r in rows] == expected
+    for r in rows:
+        if r["method"] == "vanp":  # not reimplemented: the paper's number only
+            assert r["success_pct"] == "" and r["paper_success_pct"] != ""
+            continue
+        assert int(r["trials"]) == 2
+        assert float(r["success_pct"]) in (0.0, 50.0, 100.0)
+        assert float(r["norm_length"]) >= 0.0 and float(r["frechet_m"]) >= 0.0
+        paper = PAPER_TABLE1[r["scenario"]][r["method"]]
+        assert float(r["paper_success_pct"]) == paper[0] and float(r["paper_frechet_m"]) == paper[2]
+    res = json.loads((out / "eval" / "results.json").read_text())
+    assert res["methods"][0] == "expert" and set(res["methods"][1:]) == set(OURS)
+    with np.load(out / "eval" / "trials.npz") as z:
+        # The expert is its own reference: normalised length 1, Frechet 0.
+        np.testing.assert_allclose(z["expert/metric/norm_length"], 1.0, rtol=1e-5)
+        np.testing.assert_allclose(z["expert/metric/frechet"], 0.0, atol=1e-5)
+        for m in OURS:  # every method drove every trial of every scenario
+            assert z[f"{m}/path"].shape[0] == 3 * 2
+
+
+def test_learned_methods_use_their_bundles(tiny_run):
+    """The HALO rows come from the trained reward: its bundle scores actions differently per frame."""
+    from halo_jax.data.features import read_features
+    from halo_jax.export import load_reward
+
+    out, _, _ = tiny_run
+    scorer = load_reward(out / "bundles" / "reward.msgpack")
+    ep = out / "episodes" / json.loads((out / "episodes" / "index.json").read_text())["episodes"][0]["episode"]
+    feats, _ = read_features(ep)
+    acts = np.asarray(scorer.grid.actions(jnp.asarray([0.6, 0.0])))
+    r = np.asarray(scorer.score(jnp.asarray(feats[:2], jnp.float32), jnp.asarray(np.stack([acts, acts]))))
+    assert np.all(np.isfinite(r)) and r.shape == (2, 25) and np.ptp(r[0]) > 0
+
+
+def test_resume_skips_finished_stages_and_reproduces_the_table(tiny_run, tmp_path):
+    src, _, _ = tiny_run
+    out = tmp_path / "run"
+    shutil.copytree(src, out)
+    bag = sorted((out / "bags").glob("*.bag"))[0]
+    bag_mtime = bag.stat().st_mtime_ns
+    # Interrupt the copy after its features: markers of the later stages gone, their outputs
+    # gone, and a half-written stage directory left behind.
+    redo = STAGES[STAGES.index("reward"):]
+    for stage in redo:
+        (out / MARKER_DIR / f"{stage}.json").unlink()
+    for d in ("reward", "offline", "policies", "bundles", "eval", "plots", "heatmaps", "curves"):
+        shutil.rmtree(out / d, ignore_errors=True)
+    (out / "table.md").unlink()
+    (out / "reward.partial").mkdir()
+    (out / "reward.partial" / "junk").write_text("half-written")
+    lines: list[str] = []
+    manifest = run_benchmark(get_preset("tiny"), out, progress=False, log=lines.append)
+    for stage in STAGES[: STAGES.index("reward")]:
+        assert f"[benchmark] {stage}: done before, skipped" in lines
+        assert manifest["stages"][stage]["skipped_last_run"]
+    for stage in redo:
+        assert not manifest["stages"][stage]["skipped_last_run"]
+    assert bag.stat().st_mtime_ns == bag_mtime
+    assert not (out / "reward.partial").exists()
+    # Determinism: the same seed gives the same table.
+    assert (out / "table.md").read_text() == (src / "table.md").read_text()
+    assert (out / "table.csv").read_text() == (src / "table.csv").read_text()
+
+
+def test_run_refuses_another_configuration(tiny_run):
+    from halo_jax.errors import InputError
+
+    out, _, _ = tiny_run
+    with pytest.raises(InputError, match="another configuration"):
+        run_benchmark(get_preset("demo"), out, progress=False, log=lambda s: None)
+
+
+# ----------------------------------------------------------------------------- CLI bad input
+
+
+def _cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "halo_jax.cli", "benchmark", *args], capture_output=True, text=True,
+                          cwd=cwd)
+
+
+def test_cli_paper_preset_without_weights_is_one_line_exit_2(tmp_path):
+    out = tmp_path / "paper_run"
+    r = _cli("--preset", "paper", "--out", str(out), "--no-progress")
+    assert r.returncode == 2
+    assert len(r.stderr.strip().splitlines()) == 1 and "--weights" in r.stderr
+    assert not out.exists()  # nothing written
+    r = _cli("--preset", "paper", "--out", str(out), "--weights", str(tmp_path / "missing.pth"))
+    assert r.returncode == 2 and "no such file" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_cli_out_is_a_file_or_foreign_directory(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("keep me")
+    r = _cli("--preset", "tiny", "--out", str(f), "--no-progress")
+    assert r.returncode == 2 and "not a directory" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert f.read_text() == "keep me"
+    d = tmp_path / "dir"
+    d.mkdir()
+    (d / "mine.txt").write_text("x")
+    r = _cli("--preset", "tiny", "--out", str(d), "--no-progress")
+    assert r.returncode == 2 and "not empty" in r.stderr
+    assert sorted(p.name for p in d.iterdir()) == ["mine.txt"]
