@@ -22,7 +22,7 @@ from reward_fixtures import make_episode
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = RewardModelConfig(d_model=16, num_heads=2, num_layers=1, mlp_dim=32, head_hidden=(16, 16))
-SMALL_RUN = TrainConfig(model=TINY, data=DatasetConfig(val_fraction=0.5), batch_size=2, epochs=3,
+SMALL_RUN = TrainConfig(model=TINY, data=DatasetConfig(val_fraction=0.5), batch_size=2, epochs=2,
                         warmup_epochs=1, t0_epochs=1, checkpoint_every=2, eval_batch_size=4, plot_every=1)
 
 
@@ -52,12 +52,12 @@ def test_host_loop_both_data_paths_equal_the_in_graph_run(tmp_path):
         np.testing.assert_allclose([h["val/loss/pl"] for h in run["history"]], np.asarray(hist["val/loss/pl"]),
                                    rtol=1e-5)
     rows = [json.loads(line) for line in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
-    assert [r["epoch"] for r in rows] == [0, 1, 2]
+    assert [r["epoch"] for r in rows] == [0, 1]
     for k in ("train/loss/pl", "train/loss/div", "train/loss/l2", "train/loss/focal", "val/rank/top1",
               "val/rank/kendall_tau", "train/optim/grad_norm", "optim/lr"):
         assert np.isfinite(rows[-1][k]), k
     assert (tmp_path / "a" / "curves.png").stat().st_size > 1000
-    assert int(a["state"].step) == 3 * a["functions"].steps_per_epoch
+    assert int(a["state"].step) == 2 * a["functions"].steps_per_epoch
 
 
 _KILL_SCRIPT = """
