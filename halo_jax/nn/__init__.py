@@ -10,6 +10,8 @@ import importlib
 _EXPORTS = {
     "load_encoder": "halo_jax.nn.dinov2",
     "RewardModel": "halo_jax.nn.reward_model",
+    "RewardModelConfig": "halo_jax.nn.reward_model",
+    "ActionGridConfig": "halo_jax.nn.reward_model",
 }
 
 __all__ = sorted(_EXPORTS)
