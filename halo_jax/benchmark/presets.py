@@ -218,7 +218,11 @@ def _demo() -> BenchmarkPreset:
     image = 112
     kw = dict(d_model=128, num_layers=1, num_heads=4, mlp_dim=256, head_hidden=(128, 128))
     model = _model(image, "patchproj", **kw)
-    trunk = _model(image, "patchproj", **kw, transformer_dropout=0.0, head_dropout=0.0)
+    # The critics' trunk (the reward model's structure) is the RL stages' cost: each update runs it
+    # on 2 x batch frames for twin online and target critics. Measured: d 128 made one IQL run of
+    # 1000 updates take > 4 CPU-minutes, so the demo's critics are narrower (d 32).
+    trunk = _model(image, "patchproj", d_model=32, num_layers=1, num_heads=2, mlp_dim=64, head_hidden=(64, 64),
+                   transformer_dropout=0.0, head_dropout=0.0)
     return BenchmarkPreset(
         name="demo", seed=0, robot="jackal", encoder="patchproj", image_px=image, resize_px=128,
         drives=DriveConfig(expert_drives=16, danger_drives=8, max_steps=200),
@@ -228,12 +232,12 @@ def _demo() -> BenchmarkPreset:
                                  checkpoint_every=100_000, plot_every=5, learning_rate=1e-3),
         transitions=TransitionConfig(robot="jackal", seed=0),
         networks=NetworkConfig(trunk=trunk, hidden=(256, 256), action_scale=_jackal_scale()),
-        iql=RLTrainConfig(algo="iql", steps=3000, batch_size=128, updates_per_call=100, eval_every=500,
-                          checkpoint_every=3000),
-        td3bc=RLTrainConfig(algo="td3bc", steps=3000, batch_size=128, updates_per_call=100, eval_every=500,
-                            checkpoint_every=3000),
+        iql=RLTrainConfig(algo="iql", steps=1000, batch_size=64, updates_per_call=100, eval_every=500,
+                          checkpoint_every=1000),
+        td3bc=RLTrainConfig(algo="td3bc", steps=1000, batch_size=64, updates_per_call=100, eval_every=500,
+                            checkpoint_every=1000),
         dwa=DWAConfig(),
-        eval=EvalConfig(trials=10, time_limit_s=50.0),
+        eval=EvalConfig(trials=10, time_limit_s=40.0),
         feature_batch=32, heatmap_frames=4,
     )
 
