@@ -45,8 +45,9 @@ def plackett_luce_loss(rewards, ranking) -> jnp.ndarray:
     """Negative log-likelihood of a ranking under the Plackett-Luce model (paper Eq. 5).
 
     L = -sum_{i<n} theta_sigma(i) + sum_{i<n} log sum_{j>=i} exp(theta_sigma(j)); the i = n term
-    is identically 0 so summing over all n is the same. The suffix log-sum-exp is a reverse
-    cumulative logsumexp, stable for |reward| up to 1e4 and beyond.
+    is identically 0 so summing over all n is the same. The suffix log-sum-exps are one masked
+    (n, n) logsumexp rather than a reverse cumulative scan: exact, stable for |reward| up to 1e4
+    and beyond, and for n = 25 far cheaper to compile than `lax.cumlogsumexp`.
 
     Args:
       rewards: (..., n) predicted rewards theta.
@@ -56,7 +57,9 @@ def plackett_luce_loss(rewards, ranking) -> jnp.ndarray:
     """
     rewards = jnp.asarray(rewards, jnp.float32)
     ranked = jnp.take_along_axis(rewards, jnp.asarray(ranking, jnp.int32), axis=-1)
-    suffix = jax.lax.cumlogsumexp(ranked, axis=ranked.ndim - 1, reverse=True)
+    n = ranked.shape[-1]
+    suffix_mask = jnp.arange(n)[None, :] >= jnp.arange(n)[:, None]  # (i, j): j >= i
+    suffix = jax.nn.logsumexp(ranked[..., None, :], axis=-1, where=suffix_mask)
     return jnp.sum(suffix - ranked, axis=-1)
 
 
