@@ -24,7 +24,7 @@ install: $(VENV)/.installed
 install-test: $(VENV)/.installed-test
 
 demo: $(VENV)/.installed
-	$(VENV)/bin/halo-jax grid-demo --out $(DEMO_OUT)
+	$(VENV)/bin/halo-jax benchmark --preset demo --out $(DEMO_OUT)
 
 # The annotation tool's end-to-end test drives Debian's headless Chromium (root on CI).
 .PHONY: browser-deps

@@ -583,4 +583,7 @@ def run_benchmark(preset, out_dir, *, weights: str | None = None, progress: bool
         _write_json(out / MANIFEST, manifest)
         if stop_after == stage:
             break
+    if stop_after is None and (out / MARKER_DIR / "report.json").exists() and manifest["stages"]["report"].get(
+            "skipped_last_run") and (out / "summary.txt").exists():
+        log((out / "summary.txt").read_text().rstrip())  # nothing was left to do: say where to look
     return manifest
