@@ -1,5 +1,5 @@
 """Reward training: schedule, the two data paths vs the in-graph run, SIGKILL + resume, sharding,
-the CLI, and learning on a synthetic preference set."""
+the CLI. (The learning test is tests/test_reward_learning.py.)"""
 
 import json
 import os
@@ -11,7 +11,6 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -164,61 +163,3 @@ def test_sharded_step_equals_single_device_step():
     r = subprocess.run([sys.executable, "-c", _SHARD_SCRIPT.format(tests=str(REPO / "tests"))], env=env,
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0 and "sharded-ok" in r.stdout, r.stdout + r.stderr
-
-
-def _synthetic(n, seed, cfg):
-    """Frames whose features say where the way is free: the reference's own corridor carries a
-    'free' code growing with distance, every other patch a 'blocked' code (chance top-1: 1/25)."""
-    from halo_jax.geometry import trajectory_masks
-    from halo_jax.nn.reward_model import model_camera
-    from halo_jax.reward.dataset import preference_targets
-
-    rng = np.random.default_rng(seed)
-    side = rng.integers(0, 3, n)  # right / straight / left is free
-    refs = np.stack([np.full(n, 0.6), (side - 1) * 0.48], -1).astype(np.float32)
-    actions, rankings, targets = preference_targets(refs, np.zeros((n, 5), bool))
-    m = np.asarray(trajectory_masks(jnp.asarray(refs), model_camera(cfg)))
-    free = m.reshape(n, 16, 2, 16, 2).max(axis=(2, 4)).reshape(n, 256)
-    far = free * (1.0 - np.repeat(np.arange(16), 16)[None] / 16.0)
-    basis = np.random.default_rng(7).normal(size=(3, cfg.feature_dim))
-    basis /= np.linalg.norm(basis, axis=1, keepdims=True)
-    feats = 3 * (free[..., None] * basis[0] + 3 * far[..., None] * basis[1] + 3 * (1 - free)[..., None] * basis[2])
-    feats += 0.6 * rng.normal(size=feats.shape) / np.sqrt(cfg.feature_dim)
-    return {"features": feats.astype(np.float16), "actions": actions, "rankings": rankings, "targets": targets}
-
-
-def test_learns_the_free_side_from_features(tmp_path):
-    """End to end from episode files: features that encode which way is free (the reference's own
-    corridor carries a 'free' code growing with distance, every other patch a 'blocked' code) are
-    enough to learn the preference ranking: validation Kendall tau climbs from ~0 (chance) and the
-    PL NLL drops clearly below its untrained value. (The issue's target, validation top-1 > 0.8,
-    needs ~10x more steps than this test's budget on a 2-core CPU: see docs/reward.md.)"""
-    import dataclasses
-
-    from halo_jax.data.answers import Answers, write_answers
-    from halo_jax.data.episode import write_episode
-    from reward_fixtures import write_features_file
-
-    model = RewardModelConfig(d_model=32, num_heads=2, num_layers=0, mlp_dim=64, head_hidden=(64, 64),
-                              transformer_dropout=0.0, head_dropout=0.0)
-    eps = []
-    for i, n in enumerate((48, 24)):
-        s = _synthetic(n, i, model)
-        d = tmp_path / f"e{i}"
-        refs = np.asarray(s["actions"])[:, 12]
-        write_episode(d, stamps=np.arange(n) * 0.1, pose=np.zeros((n, 3)), v=refs[:, 0], omega=refs[:, 1],
-                      images=[np.zeros((36, 64, 3), np.uint8)] * n)
-        write_answers(d, Answers(np.ones(n, bool), np.zeros((n, 5), bool), np.full((n, 2), np.nan, np.float32)))
-        write_features_file(d, s["features"])
-        eps.append(d)
-    cfg = TrainConfig(model=model, data=DatasetConfig(val_fraction=0.5, seed=3), batch_size=8, epochs=10,
-                      warmup_epochs=1, t0_epochs=100, learning_rate=1e-2, eval_batch_size=24, plot_every=100,
-                      checkpoint_every=10_000, loss=dataclasses.replace(TrainConfig().loss, diversity=0.0))
-    ds = load_preference_dataset(eps, model, cfg.data)
-    assert ds.val_episodes == (1,)  # 48 frames to train on, 24 to validate
-    r = fit(cfg, ds, tmp_path / "run", progress=False)
-    h = r["history"]
-    first, last = h[0], h[-1]
-    # Measured here: tau 0.29 -> 0.38 and NLL 57.3 -> 53.9 over the 10 epochs (60 steps).
-    assert last["val/rank/kendall_tau"] > max(0.33, first["val/rank/kendall_tau"] + 0.05)
-    assert last["val/loss/pl"] < first["val/loss/pl"] - 2.0
