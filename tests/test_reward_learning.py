@@ -11,7 +11,7 @@ several grid candidates then have identical masks, which caps any model's top-1.
 
 Training is the in-graph path (`make_train`, one jitted program) on episodes written to disk and
 loaded as a `PreferenceDataset` with its by-episode split; only hyperparameters are tuned for the
-test's budget: a tiny model (d 32, no Transformer layer), batch 4, peak lr 5e-3 with one cosine
+test's budget: a tiny model (d 32, no Transformer layer), batch 4, peak lr 1e-2 with one cosine
 cycle, lambda_1 (diversity) 0.5 through the traced hparams.
 """
 
@@ -35,7 +35,7 @@ def test_validation_top1_rises_above_0_8(tmp_path):
     assert ds.val_episodes == (1,)  # 96 frames to train on, 48 frames of another episode to validate
     epochs = 10
     cfg = TrainConfig(model=MODEL, data=DatasetConfig(val_fraction=0.5, seed=3), batch_size=4,
-                      epochs=epochs, warmup_epochs=1, t0_epochs=epochs, learning_rate=5e-3,
+                      epochs=epochs, warmup_epochs=1, t0_epochs=epochs, learning_rate=1e-2,
                       eval_batch_size=48, patience_epochs=epochs)
     hp = dict(default_hparams(cfg), diversity_weight=jnp.float32(0.5))
     state, h = jax.jit(make_train(cfg, ds))(jax.random.key(0), hp)
@@ -43,7 +43,8 @@ def test_validation_top1_rises_above_0_8(tmp_path):
     tau = np.asarray(h["val/rank/kendall_tau"])
     pl = np.asarray(h["val/loss/pl"])
     print("val top1", top1.round(3), "tau", tau.round(3))
-    # Measured here: top-1 0.0 -> 1.0 (from epoch 5 on), tau 0.07 -> 0.59, PL NLL 57.6 -> 44.6.
+    # Measured here: top-1 0.0 -> 1.0 (from epoch 2 on), tau 0.16 -> 0.74, PL NLL 57.3 -> 38.5; the same
+    # setup with training keys / data seeds 1, 2, 3 also ends at top-1 1.0 (tau 0.66-0.72).
     assert top1[0] < 0.3
     assert top1[-1] > 0.8
     assert tau[-1] > tau[0] + 0.3 and tau[-1] > 0.5
