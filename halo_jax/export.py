@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import os
-import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
@@ -27,6 +25,7 @@ import msgpack
 import numpy as np
 
 from halo_jax.errors import InputError
+from halo_jax.io import atomic_write_bytes
 
 __all__ = ["REWARD_FORMAT", "export_reward", "read_reward_bundle", "load_reward", "RewardScorer"]
 
@@ -52,20 +51,6 @@ def _unpack_tree(tree, where: str) -> Any:
     return {k: _unpack_tree(v, f"{where}/{k}") for k, v in tree.items()}
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def export_reward(path, params, model_config, *, camera=None, grid=None, meta: dict | None = None) -> Path:
     """Write a reward bundle (atomically) and return its path.
 
@@ -87,7 +72,7 @@ def export_reward(path, params, model_config, *, camera=None, grid=None, meta: d
         "meta": dict(meta or {}), "params": _pack_tree(jax_to_numpy(params)),
     }
     path = Path(path)
-    _atomic_write(path, msgpack.packb(bundle, use_bin_type=True))
+    atomic_write_bytes(path, msgpack.packb(bundle, use_bin_type=True), fsync=True)
     return path
 
 
@@ -97,22 +82,28 @@ def jax_to_numpy(tree):
     return np.asarray(tree)
 
 
+def _read_bundle(path: Path, kind: str, fmt: str, version: int) -> dict:
+    """The raw msgpack dict of a `kind` bundle, its format tag and version checked."""
+    try:
+        raw = msgpack.unpackb(path.read_bytes(), raw=False)
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such bundle") from None
+    except (OSError, ValueError, msgpack.UnpackException) as err:
+        raise InputError(f"{path}: not a msgpack {kind} bundle ({err})") from None
+    if not isinstance(raw, dict) or raw.get("format") != fmt:
+        raise InputError(f"{path}: not a {fmt} file")
+    if int(raw.get("version", -1)) > version:
+        raise InputError(f"{path}: bundle version {raw.get('version')} is newer than this halo-jax reads")
+    return raw
+
+
 def read_reward_bundle(path) -> dict:
     """The bundle's fields: model (RewardModelConfig), camera (CameraConfig), grid, meta, params."""
     from halo_jax.geometry import CameraConfig
     from halo_jax.nn.reward_model import ActionGridConfig, RewardModelConfig
 
     path = Path(path)
-    try:
-        raw = msgpack.unpackb(path.read_bytes(), raw=False)
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such bundle") from None
-    except (OSError, ValueError, msgpack.UnpackException) as err:
-        raise InputError(f"{path}: not a msgpack reward bundle ({err})") from None
-    if not isinstance(raw, dict) or raw.get("format") != REWARD_FORMAT:
-        raise InputError(f"{path}: not a {REWARD_FORMAT} file")
-    if int(raw.get("version", -1)) > REWARD_VERSION:
-        raise InputError(f"{path}: bundle version {raw.get('version')} is newer than this halo-jax reads")
+    raw = _read_bundle(path, "reward", REWARD_FORMAT, REWARD_VERSION)
     try:
         model = RewardModelConfig.from_dict(raw["model"])
         camera = CameraConfig(**raw["camera"])
@@ -188,7 +179,7 @@ def export_policy(path, params, network_config, *, meta: dict | None = None) -> 
     bundle = {"format": POLICY_FORMAT, "version": POLICY_VERSION, "network": network_config.to_dict(),
               "meta": dict(meta or {}), "params": _pack_tree(jax_to_numpy(params))}
     path = Path(path)
-    _atomic_write(path, msgpack.packb(bundle, use_bin_type=True))
+    atomic_write_bytes(path, msgpack.packb(bundle, use_bin_type=True), fsync=True)
     return path
 
 
@@ -197,16 +188,7 @@ def read_policy_bundle(path) -> dict:
     from halo_jax.nn.policy import NetworkConfig
 
     path = Path(path)
-    try:
-        raw = msgpack.unpackb(path.read_bytes(), raw=False)
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such bundle") from None
-    except (OSError, ValueError, msgpack.UnpackException) as err:
-        raise InputError(f"{path}: not a msgpack policy bundle ({err})") from None
-    if not isinstance(raw, dict) or raw.get("format") != POLICY_FORMAT:
-        raise InputError(f"{path}: not a {POLICY_FORMAT} file")
-    if int(raw.get("version", -1)) > POLICY_VERSION:
-        raise InputError(f"{path}: bundle version {raw.get('version')} is newer than this halo-jax reads")
+    raw = _read_bundle(path, "policy", POLICY_FORMAT, POLICY_VERSION)
     try:
         network = NetworkConfig.from_dict(raw["network"])
     except (KeyError, TypeError, ValueError) as err:

@@ -12,10 +12,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from halo_jax.io import atomic_write_bytes, save_figure
 
 PATTERNS = {
     "all allowed": ([True, True, True, True], False),
@@ -40,26 +41,12 @@ class GridDemoConfig:
     camera: str = "jackal"
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
-
-
 def _save_png(path: Path, rgb: np.ndarray) -> None:
     import cv2
 
     ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     assert ok
-    _atomic_write_bytes(path, buf.tobytes())
-
-
-def _save_figure(path: Path, fig) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
-    os.close(fd)
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    os.replace(tmp, path)
+    atomic_write_bytes(path, buf.tobytes())
 
 
 def grid_supervision(reference, answers, danger):
@@ -140,8 +127,7 @@ def run_grid_demo(out_dir: str | os.PathLike, config: GridDemoConfig = GridDemoC
             "mass": {"left": left_mass, "right": right_mass, "slower": slow_mass, "faster": fast_mass},
         }
     fig.tight_layout()
-    _save_figure(out / "preferences.png", fig)
-    plt.close(fig)
+    save_figure(fig, out / "preferences.png", dpi=110, bbox_inches="tight")
 
     masks = {}
     for label, ref in [("straight", (1.0, 0.0)), ("turning", (1.0, 0.5))]:
@@ -156,5 +142,5 @@ def run_grid_demo(out_dir: str | os.PathLike, config: GridDemoConfig = GridDemoC
         _save_png(out / f"masks_{label}.png", np.repeat((big * 255).astype(np.uint8)[..., None], 3, -1))
         summary[f"mask_cells_{label}"] = [int(x) for x in m.reshape(25, -1).sum(-1)]
 
-    _atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
+    atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
     return summary

@@ -14,28 +14,17 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from halo_jax.io import atomic_write_bytes
 
 __all__ = ["write_report", "load_table", "summary_text"]
 
 _LABELS = {"dwa": "DWA (LiDAR)", "her_td3bc": "HER + TD3-BC", "her_iql": "HER + IQL", "halo_td3bc": "HALO + TD3-BC",
            "halo_iql": "HALO + IQL", "halo_dwa": "HALO + DWA"}
-
-
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _plt():
@@ -52,7 +41,7 @@ def _save_fig(fig, path: Path, dpi: int = 110) -> None:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
     plt.close(fig)
-    _atomic_bytes(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def load_table(run_dir) -> dict:
@@ -217,8 +206,8 @@ def write_report(ctx) -> dict:
     preset = ctx.preset
     res = json.loads((run / "eval" / "results.json").read_text())
     table = load_table(run)
-    _atomic_bytes(run / "table.md", to_markdown(table).encode())
-    _atomic_bytes(run / "table.csv", to_csv(table).encode())
+    atomic_write_bytes(run / "table.md", to_markdown(table).encode())
+    atomic_write_bytes(run / "table.csv", to_csv(table).encode())
     out = {"table": ["table.md", "table.csv"]}
     for sub in ("plots", "heatmaps", "curves"):
         (run / sub).mkdir(exist_ok=True)
@@ -232,6 +221,6 @@ def write_report(ctx) -> dict:
     if (run / "manifest.json").exists():
         manifest = json.loads((run / "manifest.json").read_text())
     text = summary_text(run, table, manifest)
-    _atomic_bytes(run / "summary.txt", (text + "\n").encode())
+    atomic_write_bytes(run / "summary.txt", (text + "\n").encode())
     ctx.log(text)
     return out

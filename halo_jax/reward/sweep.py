@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from halo_jax.errors import InputError
+from halo_jax.io import atomic_write_text
 from halo_jax.reward.train import TrainConfig, default_hparams, make_train
 
 __all__ = ["sweep_grid", "run_sweep", "write_sweep_report", "load_grid_file"]
@@ -86,12 +87,6 @@ def run_sweep(config: TrainConfig, data, runs: list[dict], out_dir=None):
     return rows, history, states
 
 
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def write_sweep_report(rows: list[dict], history: dict, out_dir) -> None:
     """sweep.csv, sweep.md and sweep_curves.png in out_dir."""
     import io
@@ -108,12 +103,12 @@ def write_sweep_report(rows: list[dict], history: dict, out_dir) -> None:
     w = csv.DictWriter(buf, fieldnames=cols)
     w.writeheader()
     w.writerows(rows)
-    _atomic_text(out / "sweep.csv", buf.getvalue())
+    atomic_write_text(out / "sweep.csv", buf.getvalue())
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
         lines.append("| " + " | ".join(f"{r[c]:.4g}" if isinstance(r[c], float) else str(r[c]) for c in cols) + " |")
-    _atomic_text(out / "sweep.md", "\n".join(lines) + "\n")
-    _atomic_text(out / "sweep.json", json.dumps(rows, indent=2) + "\n")
+    atomic_write_text(out / "sweep.md", "\n".join(lines) + "\n")
+    atomic_write_text(out / "sweep.json", json.dumps(rows, indent=2) + "\n")
 
     keys = [k for k in ("val/loss/pl", "val/rank/top1", "train/loss/total") if k in history]
     fig, axes = plt.subplots(1, len(keys), figsize=(5 * len(keys), 4), squeeze=False)

@@ -27,9 +27,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import queue
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -43,6 +41,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from halo_jax.errors import InputError
+from halo_jax.io import save_figure, write_jsonl
 from halo_jax.losses import LossWeights, halo_loss
 from halo_jax.metrics import kendall_tau, top1_accuracy
 from halo_jax.nn.reward_model import RewardModel, RewardModelConfig
@@ -474,18 +473,7 @@ def plot_curves(history: list[dict], path) -> None:
         ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    tmp = Path(path).with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, path)
-
-
-def _write_jsonl(path: Path, rows: list[dict]) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".metrics.")
-    with os.fdopen(fd, "w") as f:
-        for r in rows:
-            f.write(json.dumps(r) + "\n")
-    os.replace(tmp, path)
+    save_figure(fig, path, dpi=90)
 
 
 def _checkpoint_manager(out_dir: Path, config: TrainConfig):
@@ -627,7 +615,7 @@ def fit(config: TrainConfig, dataset: PreferenceDataset, out_dir, *, key=None, h
             raise InputError(f"{out_dir}: --resume with a different configuration than the checkpoint's")
     else:
         state = jax.device_put(state, repl)
-    _write_jsonl(out_dir / METRICS_FILE, history)
+    write_jsonl(out_dir / METRICS_FILE, history)
 
     def save(step_i: int):
         meta = dict(meta_base, history=history, acc_steps=acc_steps, step=step_i)
@@ -678,7 +666,7 @@ def fit(config: TrainConfig, dataset: PreferenceDataset, out_dir, *, key=None, h
                     out["best_val"] = float(state.best_val)
                     out["time_s"] = time.perf_counter() - t_start
                     history.append(_history_row(epoch, done, out))
-                    _write_jsonl(out_dir / METRICS_FILE, history)
+                    write_jsonl(out_dir / METRICS_FILE, history)
                     if (epoch + 1) % config.plot_every == 0:
                         plot_curves(history, out_dir / CURVES_FILE)
                     acc, acc_steps = None, 0

@@ -19,7 +19,6 @@ import dataclasses
 import functools
 import json
 import os
-import tempfile
 import time
 from functools import partial
 from pathlib import Path
@@ -30,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from halo_jax.errors import InputError
+from halo_jax.io import save_figure, write_jsonl
 from halo_jax.rl.common import Networks
 from halo_jax.rl.iql import IQLConfig, init_iql, iql_update_k
 from halo_jax.rl.td3bc import TD3BCConfig, init_td3bc, td3bc_update_k
@@ -186,18 +186,7 @@ def plot_curves(history: list[dict], path, algo: str) -> None:
     for ax in list(axes[0][len(train_keys):]) + list(axes[1][len(val_keys):]):
         ax.axis("off")
     fig.tight_layout()
-    tmp = Path(path).with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, path)
-
-
-def _write_jsonl(path: Path, rows: list[dict]) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".metrics.")
-    with os.fdopen(fd, "w") as f:
-        for r in rows:
-            f.write(json.dumps(r) + "\n")
-    os.replace(tmp, path)
+    save_figure(fig, path, dpi=90)
 
 
 def _rows(step: int, seeds, info: dict) -> list[dict]:
@@ -321,12 +310,12 @@ def fit(data, out_dir, config: TrainConfig, nets: Networks, algo_config=None, *,
             bar.update(task, completed=step, rate=f"{rate:.1f} upd/s",
                        info=f"critic {lead.get('critic/loss') or float('nan'):.4g}")
             if step % config.checkpoint_every == 0 or step == config.steps or (stop_after and step >= stop_after):
-                _write_jsonl(out_dir / METRICS_FILE, history)
+                write_jsonl(out_dir / METRICS_FILE, history)
                 plot_curves(history, out_dir / CURVES_FILE, config.algo)
                 save()
             if stop_after is not None and step >= stop_after:
                 break
-    _write_jsonl(out_dir / METRICS_FILE, history)
+    write_jsonl(out_dir / METRICS_FILE, history)
     plot_curves(history, out_dir / CURVES_FILE, config.algo)
     mgr.close()
     bundles = []

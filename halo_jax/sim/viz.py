@@ -7,10 +7,10 @@ Host code (matplotlib, Agg backend; Pillow for the GIF). Writes are atomic (temp
 from __future__ import annotations
 
 import io
-import os
-import tempfile
 
 import numpy as np
+
+from halo_jax.io import atomic_write_bytes
 
 __all__ = ["draw_map", "save_map_png", "save_episode_gif"]
 
@@ -91,19 +91,6 @@ def draw_map(ax, world, *, ped_tracks=None, trajectories=None, robot_width_m=Non
     ax.set_ylabel("y (m)")
 
 
-def _atomic_write(path, data: bytes):
-    path = os.fspath(path)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def save_map_png(path, world, *, ped_tracks=None, trajectories=None, robot_width_m=None, title=None, dpi=110):
     """Write a top-down map PNG of `world` (see `draw_map` for the arguments)."""
     plt = _plt()
@@ -116,7 +103,7 @@ def save_map_png(path, world, *, ped_tracks=None, trajectories=None, robot_width
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
     plt.close(fig)
-    _atomic_write(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def save_episode_gif(path, world, frames, poses, *, ped_tracks=None, every: int = 2, fps: float = 5.0,
@@ -151,4 +138,4 @@ def save_episode_gif(path, world, frames, poses, *, ped_tracks=None, every: int 
         images.append(Image.open(buf).convert("P", palette=Image.ADAPTIVE))
     out = io.BytesIO()
     images[0].save(out, format="GIF", save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
-    _atomic_write(path, out.getvalue())
+    atomic_write_bytes(path, out.getvalue())
