@@ -18,6 +18,7 @@ __all__ = [
     "CameraConfig",
     "ground_homography",
     "rollout_unicycle",
+    "rollout_from_pose",
     "trajectory_mask",
     "trajectory_masks",
     "cell_ground_points",
@@ -148,6 +149,16 @@ def rollout_unicycle(action: jnp.ndarray, horizon_s: float = 3.0, dt: float = 0.
     x = v * t * jnp.sinc(theta / jnp.pi)
     y = v * t * jnp.sin(theta / 2) * jnp.sinc(theta / (2 * jnp.pi))
     return jnp.stack([x, y, theta], axis=-1)
+
+
+def rollout_from_pose(pose, action, horizon_s: float, dt: float) -> jnp.ndarray:
+    """Poses (T, 3) at t = dt, 2 dt, ..., T dt (T = round(horizon_s / dt)) holding `action` from
+    the world pose (x, y, theta): `rollout_unicycle` without its t = 0 row, moved to `pose`."""
+    local = rollout_unicycle(action, horizon_s, dt)[1:]
+    pose = jnp.asarray(pose, jnp.float32)
+    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
+    fwd, side = local[:, 0], local[:, 1]
+    return jnp.stack([pose[0] + c * fwd - s * side, pose[1] + s * fwd + c * side, pose[2] + local[:, 2]], -1)
 
 
 @functools.lru_cache(maxsize=64)

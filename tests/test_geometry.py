@@ -12,6 +12,7 @@ from halo_jax.geometry import (
     CameraConfig,
     cell_ground_points,
     ground_homography,
+    rollout_from_pose,
     rollout_unicycle,
     trajectory_mask,
     trajectory_masks,
@@ -215,3 +216,14 @@ def test_encoder_view_matches_crop_of_resized_image():
     np.testing.assert_allclose(a[:2] / a[2], b[:2] / b[2] - np.array([116, 16]), atol=1e-3)
     # Without a separate resize, the short side goes straight to the crop size.
     assert JACKAL.center_cropped(224).fx == pytest.approx(640 * 398 / 1280)
+
+
+def test_rollout_from_pose_moves_the_local_arc():
+    pose = jnp.array([2.0, -1.0, 0.7])
+    out = np.asarray(rollout_from_pose(pose, jnp.array([1.2, -0.4]), 2.0, 0.5))
+    local = rollout_np(1.2, -0.4, 2.0, 0.5)[1:]
+    c, s = math.cos(0.7), math.sin(0.7)
+    expected = np.stack([2.0 + c * local[:, 0] - s * local[:, 1], -1.0 + s * local[:, 0] + c * local[:, 1],
+                         0.7 + local[:, 2]], 1)
+    assert out.shape == (4, 3)
+    np.testing.assert_allclose(out, expected, atol=1e-4)

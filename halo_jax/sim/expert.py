@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from halo_jax.geometry import rollout_from_pose
 from halo_jax.robots import RobotConfig
 from halo_jax.sim.dynamics import _rect_circle_gap, footprint_clearance
 
@@ -215,13 +216,7 @@ def lookahead_point(carry: ExpertCarry, xy, distance_m: float):
 
 def _rollout(pose, action, steps: int, dt: float):
     """Poses (steps, 3) holding action from pose (exact arcs)."""
-    t = (jnp.arange(steps, dtype=jnp.float32) + 1.0) * dt
-    v, w = action[0], action[1]
-    th = w * t
-    fwd = v * t * jnp.sinc(th / jnp.pi)
-    side = v * t * jnp.sin(th / 2) * jnp.sinc(th / (2 * jnp.pi))
-    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
-    return jnp.stack([pose[0] + c * fwd - s * side, pose[1] + s * fwd + c * side, pose[2] + th], -1)
+    return rollout_from_pose(pose, action, steps * dt, dt)
 
 
 def pure_pursuit(pose, target, goal, robot: RobotConfig, config: ExpertConfig):

@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from halo_jax.geometry import rollout_from_pose
 from halo_jax.robots import RobotConfig
 from halo_jax.sim import world as W
 from halo_jax.sim.dynamics import _rect_circle_gap, footprint_clearance
@@ -67,14 +68,7 @@ class OracleConfig:
 
 def arc_poses(pose, action, horizon_s: float, dt: float):
     """Poses (S, 3) at t = dt, 2 dt, ..., horizon_s holding `action` from `pose` (exact arcs)."""
-    steps = int(round(horizon_s / dt))
-    t = (jnp.arange(steps, dtype=jnp.float32) + 1.0) * dt
-    v, w = action[0], action[1]
-    th = w * t
-    fwd = v * t * jnp.sinc(th / jnp.pi)
-    side = v * t * jnp.sin(th / 2) * jnp.sinc(th / (2 * jnp.pi))
-    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
-    return jnp.stack([pose[0] + c * fwd - s * side, pose[1] + s * fwd + c * side, pose[2] + th], -1)
+    return rollout_from_pose(pose, action, horizon_s, dt)
 
 
 def _terrain_at(world, xy):
