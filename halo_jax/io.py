@@ -25,6 +25,7 @@ def atomic_write_bytes(path, data: bytes, *, fsync: bool = False) -> Path:
             if fsync:
                 f.flush()
                 os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; results are meant to be shared
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
