@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from halo_jax.geometry import CameraConfig, trajectory_masks
-from halo_jax.nn.reward_model import MaskCNN, RewardModel, RewardModelConfig, aggregate, model_camera
+from halo_jax.nn.reward_model import (EncoderLayer, MaskCNN, RewardModel, RewardModelConfig, aggregate, dense_apply,
+                                      model_camera)
 
 TINY = RewardModelConfig(d_model=32, num_heads=2, num_layers=1, mlp_dim=64, head_hidden=(16, 16))
 
@@ -38,6 +39,71 @@ def test_full_model_param_shapes_and_output():
     assert "input_proj" not in shapes
     out = jax.eval_shape(lambda p: model.apply(p, f, a), jax.eval_shape(model.init, jax.random.key(0), f, a))
     assert out.shape == (2, 25) and out.dtype == jnp.float32
+
+
+@pytest.mark.parametrize("d_in,d_out", [(8, 24), (24, 8)])
+def test_dense_apply_value_and_gradients_are_the_plain_expressions(d_in, d_out):
+    """The custom backward (wider operand on the left) gives autodiff's gradients of x @ k + b."""
+    k1, k2, k3, k4 = jax.random.split(jax.random.key(0), 4)
+    x = jax.random.normal(k1, (3, 5, d_in))
+    kern = jax.random.normal(k2, (d_in, d_out))
+    bias = jax.random.normal(k3, (d_out,))
+    dy = jax.random.normal(k4, (3, 5, d_out))
+
+    def plain(x, kern, bias):
+        return x @ kern + bias
+
+    np.testing.assert_allclose(dense_apply(x, kern, bias), plain(x, kern, bias), rtol=1e-6, atol=1e-6)
+    got = jax.vjp(dense_apply, x, kern, bias)[1](dy)
+    want = jax.vjp(plain, x, kern, bias)[1](dy)
+    for g, w in zip(got, want):
+        assert g.shape == w.shape
+        np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-5)
+    # And against NumPy: dk = xᵀ dy over all rows, db = Σ dy.
+    np.testing.assert_allclose(got[1], np.einsum("bnd,bnf->df", np.asarray(x), np.asarray(dy)), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(got[2], np.asarray(dy).sum((0, 1)), rtol=1e-5, atol=1e-5)
+
+
+def _numpy_encoder_layer(p, x, heads):
+    """Pre-norm Transformer layer in float64 NumPy, one head and one frame at a time."""
+    def ln(z, q):
+        m = z.mean(-1, keepdims=True)
+        v = ((z - m) ** 2).mean(-1, keepdims=True)
+        return (z - m) / np.sqrt(v + 1e-6) * q["scale"] + q["bias"]
+
+    def dense(z, q):
+        return z @ q["kernel"] + q["bias"]
+
+    out = np.empty_like(x)
+    for b in range(x.shape[0]):
+        xb = x[b]
+        d = xb.shape[-1]
+        hd = d // heads
+        qkv = dense(ln(xb, p["norm1"]), p["qkv"])
+        att = np.zeros_like(xb)
+        for h in range(heads):
+            q = qkv[:, h * hd:(h + 1) * hd] / np.sqrt(hd)
+            k = qkv[:, d + h * hd:d + (h + 1) * hd]
+            v = qkv[:, 2 * d + h * hd:2 * d + (h + 1) * hd]
+            s = q @ k.T
+            w = np.exp(s - s.max(-1, keepdims=True))
+            att[:, h * hd:(h + 1) * hd] = (w / w.sum(-1, keepdims=True)) @ v
+        xb = xb + dense(att, p["proj"])
+        hid = dense(ln(xb, p["norm2"]), p["fc1"])
+        hid = 0.5 * hid * (1 + np.tanh(np.sqrt(2 / np.pi) * (hid + 0.044715 * hid ** 3)))
+        out[b] = xb + dense(hid, p["fc2"])
+    return out
+
+
+def test_encoder_layer_matches_numpy_reference():
+    layer = EncoderLayer(d_model=12, num_heads=3, mlp_dim=20, dropout=0.1)
+    x = jax.random.normal(jax.random.key(2), (2, 7, 12))
+    params = layer.init(jax.random.key(3), x, train=False)
+    # Non-trivial LayerNorm affine parameters, so a mix-up of scale and bias would show.
+    params = jax.tree.map(lambda a: a + 0.1 * jax.random.normal(jax.random.key(4), a.shape), params)
+    got = layer.apply(params, x, train=False)
+    p64 = jax.tree.map(lambda a: np.asarray(a, np.float64), params["params"])
+    np.testing.assert_allclose(got, _numpy_encoder_layer(p64, np.asarray(x, np.float64), 3), rtol=1e-4, atol=1e-4)
 
 
 def test_mask_cnn_shapes_and_range():

@@ -144,6 +144,61 @@ def model_camera(config: RewardModelConfig) -> CameraConfig:
     return CameraConfig.preset(config.camera).encoder_view(size, int(round(size * 256 / 224)))
 
 
+@jax.custom_vjp
+def dense_apply(x, kernel, bias):
+    """x (..., d_in) @ kernel (d_in, d_out) + bias: `nn.Dense` with a backward pass laid out for XLA:CPU.
+
+    The value and the gradients are those of the plain expression; only the order of the
+    weight-gradient dot differs. XLA:CPU makes the right operand of a dot that contracts the row
+    axis of both operands contiguous with a transposed copy. Autodiff puts the output gradient on
+    the right, so for qkv and fc1 it copied the (B·N, 3d) or (B·N, 4d) gradient (75-100 MB per
+    layer at B = 64) instead of the (B·N, d) input. Here the wider operand goes on the left.
+    """
+    return jnp.dot(x, kernel) + bias
+
+
+def _dense_fwd(x, kernel, bias):
+    return dense_apply(x, kernel, bias), (x, kernel)
+
+
+def _dense_bwd(res, dy):
+    x, kernel = res
+    x2 = x.reshape(-1, x.shape[-1])
+    dy2 = dy.reshape(-1, dy.shape[-1])
+    if dy2.shape[1] > x2.shape[1]:
+        d_kernel = jnp.einsum("nf,nd->fd", dy2, x2).T
+    else:
+        d_kernel = jnp.einsum("nd,nf->df", x2, dy2)
+    return jnp.dot(dy, kernel.T).astype(x.dtype), d_kernel.astype(kernel.dtype), dy2.sum(0).astype(kernel.dtype)
+
+
+dense_apply.defvjp(_dense_fwd, _dense_bwd)
+
+
+class Dense(nn.Module):
+    """`nn.Dense` (same 'kernel'/'bias' names, shapes and initialisers) computed by `dense_apply`."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x):
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        return dense_apply(x, kernel, bias)
+
+
+def attention(q, k, v):
+    """softmax(q kᵀ) v per head: q, k, v (B, H, N, c) -> (B, H, N, c) (q already scaled).
+
+    Heads lead so each (N, N) product is a contiguous batched matmul (with (B, N, H, c) operands
+    XLA:CPU ran the two products at a third of the speed). The softmax normaliser divides the
+    (N, c) output instead of the (N, N) weights: one pass fewer over the largest tensor.
+    """
+    logits = jnp.einsum("bhqc,bhkc->bhqk", q, k)
+    e = jnp.exp(logits - jax.lax.stop_gradient(jnp.max(logits, axis=-1, keepdims=True)))
+    return jnp.einsum("bhqk,bhkc->bhqc", e, v) / jnp.sum(e, axis=-1)[..., None]
+
+
 class EncoderLayer(nn.Module):
     """Pre-norm Transformer encoder layer: x + Drop(MHSA(LN x)); x + Drop(MLP(LN x)). (B, N, d) -> (B, N, d)."""
 
@@ -158,16 +213,13 @@ class EncoderLayer(nn.Module):
         hd = d // self.num_heads
         h = nn.LayerNorm(name="norm1")(x)
         # One fused (d, 3d) projection: a single large matmul is what the CPU runs fastest.
-        qkv = nn.Dense(3 * d, name="qkv")(h).reshape(b, n, 3, self.num_heads, hd)
-        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
-        logits = jnp.einsum("bqhc,bkhc->bhqk", q * (hd ** -0.5), k)
-        attn = jax.nn.softmax(logits, axis=-1)
-        out = jnp.einsum("bhqk,bkhc->bqhc", attn, v).reshape(b, n, d)
-        out = nn.Dense(d, name="proj")(out)
+        qkv = Dense(3 * d, name="qkv")(h).reshape(b, n, 3, self.num_heads, hd).transpose(2, 0, 3, 1, 4)
+        out = attention(qkv[0] * (hd ** -0.5), qkv[1], qkv[2])  # (B, H, N, hd)
+        out = Dense(d, name="proj")(out.transpose(0, 2, 1, 3).reshape(b, n, d))
         x = x + nn.Dropout(self.dropout, deterministic=not train)(out)
         h = nn.LayerNorm(name="norm2")(x)
-        h = nn.gelu(nn.Dense(self.mlp_dim, name="fc1")(h), approximate=True)
-        h = nn.Dense(d, name="fc2")(h)
+        h = nn.gelu(Dense(self.mlp_dim, name="fc1")(h), approximate=True)
+        h = Dense(d, name="fc2")(h)
         return x + nn.Dropout(self.dropout, deterministic=not train)(h)
 
 
