@@ -7,7 +7,7 @@ import pytest
 
 from halo_jax.geometry import CameraConfig, trajectory_masks
 from halo_jax.nn.reward_model import (EncoderLayer, MaskCNN, RewardModel, RewardModelConfig, aggregate, dense_apply,
-                                      model_camera)
+                                      hash_dropout, model_camera)
 
 TINY = RewardModelConfig(d_model=32, num_heads=2, num_layers=1, mlp_dim=64, head_hidden=(16, 16))
 
@@ -198,3 +198,31 @@ def test_dropout_train_vs_eval():
     assert not np.allclose(np.asarray(e1), np.asarray(t1))
     g = jax.jit(jax.grad(lambda p: model.apply(p, f, a, train=True, rngs={"dropout": jax.random.key(1)}).sum()))(p)
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(g))
+
+
+def test_hash_dropout_mask_statistics_and_determinism():
+    rate = 0.1
+    x = jnp.ones((64, 128, 96))
+    drop = jax.jit(hash_dropout, static_argnums=2)
+    y = np.asarray(drop(x, jax.random.key(7), rate))
+    kept = y != 0
+    n = kept.size
+    # Kept values are scaled by 1/(1-rate): the expectation is unchanged.
+    np.testing.assert_allclose(y[kept], 1 / (1 - rate), rtol=1e-6)
+    # Keep fraction within 5 standard errors of 1 - rate.
+    assert abs(kept.mean() - (1 - rate)) < 5 * np.sqrt(rate * (1 - rate) / n)
+    # Neighbours along every axis and across keys are independent: P(both dropped) ~ rate².
+    d = ~kept
+    for both in (d[:, :, 1:] & d[:, :, :-1], d[:, 1:] & d[:, :-1], d[1:] & d[:-1]):
+        assert abs(both.mean() - rate ** 2) < 5 * np.sqrt(rate ** 2 / both.size)
+    d2 = np.asarray(drop(x, jax.random.key(8), rate)) == 0
+    assert abs((d & d2).mean() - rate ** 2) < 5 * np.sqrt(rate ** 2 / n)
+    # The same key gives the same mask; rate 0 and 1 are identity and zero.
+    np.testing.assert_array_equal(np.asarray(drop(x, jax.random.key(7), rate)), y)
+    np.testing.assert_array_equal(np.asarray(hash_dropout(x, jax.random.key(7), 0.0)), np.asarray(x))
+    assert not np.asarray(hash_dropout(x, jax.random.key(7), 1.0)).any()
+    # Per-bit balance of the hash over the elements (a stuck or biased bit would show).
+    from halo_jax.nn.reward_model import _mix32
+    h = np.asarray(_mix32(_mix32(jax.lax.iota(jnp.uint32, 1 << 16) ^ jnp.uint32(12345)) + jnp.uint32(678)))
+    bits = (h[:, None] >> np.arange(32, dtype=np.uint32)) & 1
+    assert np.all(np.abs(bits.mean(0) - 0.5) < 5 * 0.5 / np.sqrt(h.size))

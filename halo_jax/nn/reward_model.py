@@ -199,6 +199,49 @@ def attention(q, k, v):
     return jnp.einsum("bhqk,bhkc->bhqc", e, v) / jnp.sum(e, axis=-1)[..., None]
 
 
+def _mix32(h):
+    """lowbias32 (C. Wellons' integer hash): a bijection of uint32 whose output bits each flip
+    with probability ~1/2 when any input bit flips."""
+    h = h ^ (h >> 16)
+    h = h * jnp.uint32(0x7FEB352D)
+    h = h ^ (h >> 15)
+    h = h * jnp.uint32(0x846CA68B)
+    return h ^ (h >> 16)
+
+
+def hash_dropout(x, key, rate: float):
+    """Inverted dropout whose keep mask is a counter-based hash of (element index, key).
+
+    Each element keeps with probability 1 - rate (to 2^-32) independently of the others; the mask
+    is a pure function of the key, so runs, resumes and sharded steps see the same one. The PRNG
+    draws only 64 bits per call: the per-element bits are integer arithmetic XLA fuses into the
+    multiply, where `jax.random.bernoulli` had RngBitGenerator write one uint32 per element
+    (~10% of the B = 64 training step on the 2-core CPU).
+    """
+    if rate <= 0.0:
+        return x
+    if rate >= 1.0:
+        return jnp.zeros_like(x)
+    seed = jax.random.bits(key, (2,), jnp.uint32)
+    idx = jax.lax.iota(jnp.uint32, x.size).reshape(x.shape)
+    h = _mix32(_mix32(idx ^ seed[0]) + seed[1])
+    keep = h >= jnp.uint32(min(round(rate * 2.0 ** 32), 2 ** 32 - 1))
+    return jnp.where(keep, x / jnp.asarray(1.0 - rate, x.dtype), jnp.zeros((), x.dtype))
+
+
+class Dropout(nn.Module):
+    """`nn.Dropout` with the mask from `hash_dropout` (same 'dropout' RNG stream)."""
+
+    rate: float
+    deterministic: bool
+
+    @nn.compact
+    def __call__(self, x):
+        if self.deterministic or self.rate <= 0.0:
+            return x
+        return hash_dropout(x, self.make_rng("dropout"), self.rate)
+
+
 class EncoderLayer(nn.Module):
     """Pre-norm Transformer encoder layer: x + Drop(MHSA(LN x)); x + Drop(MLP(LN x)). (B, N, d) -> (B, N, d)."""
 
@@ -216,11 +259,11 @@ class EncoderLayer(nn.Module):
         qkv = Dense(3 * d, name="qkv")(h).reshape(b, n, 3, self.num_heads, hd).transpose(2, 0, 3, 1, 4)
         out = attention(qkv[0] * (hd ** -0.5), qkv[1], qkv[2])  # (B, H, N, hd)
         out = Dense(d, name="proj")(out.transpose(0, 2, 1, 3).reshape(b, n, d))
-        x = x + nn.Dropout(self.dropout, deterministic=not train)(out)
+        x = x + Dropout(self.dropout, deterministic=not train)(out)
         h = nn.LayerNorm(name="norm2")(x)
         h = nn.gelu(Dense(self.mlp_dim, name="fc1")(h), approximate=True)
         h = Dense(d, name="fc2")(h)
-        return x + nn.Dropout(self.dropout, deterministic=not train)(h)
+        return x + Dropout(self.dropout, deterministic=not train)(h)
 
 
 class MaskCNN(nn.Module):
@@ -291,5 +334,5 @@ class RewardModel(nn.Module):
         h = f
         for i, width in enumerate(c.head_hidden):
             h = nn.relu(nn.Dense(width, name=f"head_{i}")(h))
-            h = nn.Dropout(c.head_dropout, deterministic=not train)(h)
+            h = Dropout(c.head_dropout, deterministic=not train)(h)
         return nn.Dense(1, name="head_out")(h)[..., 0]

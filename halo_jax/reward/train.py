@@ -83,9 +83,10 @@ class TrainConfig:
       eval_batch_size: frames per validation chunk (ours: 256).
       checkpoint_every: steps between orbax checkpoints (ours: 500); one is always written at the end.
       keep_checkpoints: checkpoints kept (ours: 3).
-      dropout_rng: PRNG implementation of the dropout masks (ours: 'rbg': XLA's RngBitGenerator,
-        several times cheaper on CPU than threefry for the (B, 256, 1536) masks; 'threefry2x32'
-        for bit-for-bit portability).
+      dropout_rng: PRNG implementation of the per-step dropout key (ours: 'rbg'; 'threefry2x32'
+        uses the run key as is). Each dropout layer draws 64 bits from it and hashes them with
+        the element index (`halo_jax.nn.reward_model.hash_dropout`), so the choice costs nothing
+        per element either way.
       prefetch: batches the streamed path's host thread keeps ready (ours: 2).
       plot_every: epochs between redraws of curves.png (ours: 10; always at the end).
     """
