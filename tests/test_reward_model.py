@@ -226,3 +226,43 @@ def test_hash_dropout_mask_statistics_and_determinism():
     h = np.asarray(_mix32(_mix32(jax.lax.iota(jnp.uint32, 1 << 16) ^ jnp.uint32(12345)) + jnp.uint32(678)))
     bits = (h[:, None] >> np.arange(32, dtype=np.uint32)) & 1
     assert np.all(np.abs(bits.mean(0) - 0.5) < 5 * 0.5 / np.sqrt(h.size))
+
+
+@pytest.mark.parametrize("ci,co,hw", [(1, 4, 32), (4, 8, 16), (8, 4, 16), (4, 1, 16), (3, 2, 5)])
+def test_conv3x3_equals_lax_conv_and_its_gradients(ci, co, hw):
+    from halo_jax.nn.reward_model import conv3x3
+
+    k1, k2, k3, k4 = jax.random.split(jax.random.key(ci * 10 + co), 4)
+    x = jax.random.normal(k1, (3, hw, hw, ci))
+    kern = jax.random.normal(k2, (3, 3, ci, co))
+    bias = jax.random.normal(k3, (co,))
+
+    def ref(x, kern, bias):
+        return jax.lax.conv_general_dilated(x, kern, (1, 1), ((1, 1), (1, 1)),
+                                            dimension_numbers=("NHWC", "HWIO", "NHWC")) + bias
+
+    np.testing.assert_allclose(conv3x3(x, kern, bias), ref(x, kern, bias), rtol=1e-5, atol=1e-5)
+    dy = jax.random.normal(k4, (3, hw, hw, co))
+    for g, w in zip(jax.vjp(conv3x3, x, kern, bias)[1](dy), jax.vjp(ref, x, kern, bias)[1](dy)):
+        np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-4)
+
+
+def test_mask_cnn_params_are_nn_conv_params():
+    """Same names, shapes and initial values as the nn.Conv version (old checkpoints still load)."""
+    import flax.linen as nn
+
+    class ConvCNN(nn.Module):
+        @nn.compact
+        def __call__(self, masks):
+            x = masks[..., None]
+            x = nn.relu(nn.Conv(4, (3, 3), padding=1, name="conv1")(x))
+            x = nn.max_pool(x, (2, 2), strides=(2, 2))
+            x = nn.relu(nn.Conv(8, (3, 3), padding=1, name="conv2")(x))
+            x = nn.Conv(4, (3, 3), padding=1, name="conv3")(x)
+            return jax.nn.sigmoid(nn.Conv(1, (3, 3), padding=1, name="conv4")(x)[..., 0])
+
+    m = (jax.random.uniform(jax.random.key(1), (5, 32, 32)) > 0.5).astype(jnp.float32)
+    p_new = MaskCNN().init(jax.random.key(0), m)
+    p_old = ConvCNN().init(jax.random.key(0), m)
+    jax.tree.map(np.testing.assert_array_equal, p_new, p_old)
+    np.testing.assert_allclose(MaskCNN().apply(p_new, m), ConvCNN().apply(p_old, m), rtol=1e-5, atol=1e-6)

@@ -19,6 +19,7 @@ from typing import Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from halo_jax.geometry import CameraConfig, trajectory_masks
 
@@ -266,6 +267,38 @@ class EncoderLayer(nn.Module):
         return x + Dropout(self.dropout, deterministic=not train)(h)
 
 
+def conv3x3(x, kernel, bias):
+    """3x3 cross-correlation, zero padding 1, stride 1, as one matmul: `lax.conv` exactly.
+
+    x (M, H, W, C_in), kernel (3, 3, C_in, C_out), bias (C_out,) -> (M, H, W, C_out).
+    Each output row is (3 padded input rows, flattened) @ a block-Toeplitz (3 (W+2) C_in, W C_out)
+    matrix built from the kernel. XLA:CPU runs convolutions with the mask CNN's 1-8 channels at a
+    few GFLOP/s; as matmuls with K = 102-432 they run far faster even counting the Toeplitz zeros.
+    """
+    m, h, w, ci = x.shape
+    co = kernel.shape[-1]
+    xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    rows = jnp.stack([xp[:, di:di + h] for di in range(3)], axis=2).reshape(m * h, 3 * (w + 2) * ci)
+    sel = np.zeros((3, w + 2, w), np.float32)  # sel[dj, j + dj, j] = 1
+    for dj in range(3):
+        sel[dj, np.arange(w) + dj, np.arange(w)] = 1.0
+    toeplitz = jnp.einsum("dJj,edio->eJijo", sel, kernel).reshape(3 * (w + 2) * ci, w * co)
+    return (rows @ toeplitz).reshape(m, h, w, co) + bias
+
+
+class Conv3x3(nn.Module):
+    """`nn.Conv(features, (3, 3), padding=1)` (same 'kernel'/'bias' names, shapes, initialisers)
+    computed by `conv3x3`."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x):
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        return conv3x3(x, kernel, bias)
+
+
 class MaskCNN(nn.Module):
     """The appendix's mask CNN: (M, 32, 32) binary masks -> (M, 16, 16) weights in (0, 1).
 
@@ -278,11 +311,11 @@ class MaskCNN(nn.Module):
     def __call__(self, masks):
         c1, c2, c3 = self.channels
         x = masks[..., None]  # NHWC
-        x = nn.relu(nn.Conv(c1, (3, 3), padding=1, name="conv1")(x))
+        x = nn.relu(Conv3x3(c1, name="conv1")(x))
         x = nn.max_pool(x, (2, 2), strides=(2, 2))
-        x = nn.relu(nn.Conv(c2, (3, 3), padding=1, name="conv2")(x))
-        x = nn.Conv(c3, (3, 3), padding=1, name="conv3")(x)
-        x = nn.Conv(1, (3, 3), padding=1, name="conv4")(x)
+        x = nn.relu(Conv3x3(c2, name="conv2")(x))
+        x = Conv3x3(c3, name="conv3")(x)
+        x = Conv3x3(1, name="conv4")(x)
         return jax.nn.sigmoid(x[..., 0])
 
 
