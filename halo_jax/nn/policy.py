@@ -18,8 +18,9 @@ critics "follow the same structure as the reward model", which this keeps.
 
 `QNetwork` is written with `setup` so its two halves can be applied on their own:
 `encode` (the Transformer, once per frame) and `score` (masks -> CNN -> weighted sum -> head,
-per action). Twin critics are two parameter sets stacked on a leading axis and applied in one
-`jax.vmap` (`twin_q`); see `halo_jax.rl.iql` for what is shared between calls.
+per action). Twin critics are two parameter sets stacked on a leading axis and applied one after
+the other in the same graph (`twin_q`; a `jax.vmap` over the stack made XLA:CPU's matmuls batched
+and the IQL update 15% slower); see `halo_jax.rl.iql` for what is shared between calls.
 """
 
 from __future__ import annotations
@@ -236,8 +237,10 @@ def init_twin(key, module: QNetwork, features, goal, actions, n: int = 2):
 
 
 def twin_q(module: QNetwork, params, features, goal, actions, masks=None):
-    """All critics in one vmapped call over stacked params: -> (n, B, A)."""
-    return jax.vmap(lambda p: module.apply(p, features, goal, actions, masks))(params)
+    """All critics over stacked params, one after another in the graph: -> (n, B, A)."""
+    n = jax.tree.leaves(params)[0].shape[0]
+    return jnp.stack([module.apply(jax.tree.map(lambda x, i=i: x[i], params), features, goal, actions, masks)
+                      for i in range(n)])
 
 
 def gaussian_log_prob(mean, log_std, actions):

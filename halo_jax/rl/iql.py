@@ -13,7 +13,7 @@ With grid augmentation the Q loss is averaged over the G grid actions of every f
 rewards, the recorded s'); V and the actor read the recorded action only.
 
 Cost notes (the Q networks dominate; see docs/rl.md for the measured effect of each):
-- the twin critics are one `jax.vmap` over stacked parameters (one batched call, not two);
+- the twin critics are stacked parameters applied in one graph (`twin_q`);
 - the trajectory masks are computed once per batch and shared by the online and target twins;
 - per frame the Transformer runs once and is shared by all A actions (the grid's 25).
 """
