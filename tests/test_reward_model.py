@@ -266,3 +266,23 @@ def test_mask_cnn_params_are_nn_conv_params():
     p_old = ConvCNN().init(jax.random.key(0), m)
     jax.tree.map(np.testing.assert_array_equal, p_new, p_old)
     np.testing.assert_allclose(MaskCNN().apply(p_new, m), ConvCNN().apply(p_old, m), rtol=1e-5, atol=1e-6)
+
+
+def test_max_pool_2x2_value_and_gradient_equal_reduce_window():
+    import flax.linen as nn
+
+    from halo_jax.nn.reward_model import max_pool_2x2
+
+    x = jax.random.normal(jax.random.key(9), (3, 8, 8, 2))
+    x = jnp.maximum(x, 0.0)  # ReLU zeros: windows with tied maxima
+    x = x.at[0, 0, 0, 0].set(1.0).at[0, 1, 1, 0].set(1.0)  # a tie between two non-zero maxima
+    g = jax.random.normal(jax.random.key(10), (3, 4, 4, 2))
+
+    def ref(x):
+        return nn.max_pool(x, (2, 2), strides=(2, 2))
+
+    np.testing.assert_array_equal(max_pool_2x2(x), ref(x))
+    np.testing.assert_array_equal(jax.vjp(max_pool_2x2, x)[1](g)[0], jax.vjp(ref, x)[1](g)[0])
+    # And under vmap, as the sweeps run it.
+    xs = jnp.stack([x, 2 * x])
+    np.testing.assert_array_equal(jax.vmap(max_pool_2x2)(xs), jax.vmap(ref)(xs))

@@ -286,6 +286,21 @@ def conv3x3(x, kernel, bias):
     return (rows @ toeplitz).reshape(m, h, w, co) + bias
 
 
+def max_pool_2x2(x):
+    """2x2 max-pool, stride 2: (M, H, W, C) -> (M, H/2, W/2, C), equal to `nn.max_pool` in value
+    and gradient (all of a window's gradient goes to its first maximum in row-major order, as
+    reduce_window's select-and-scatter does, also on ties such as ReLU zeros).
+
+    Written as a one-hot select so that it batches: under `jax.vmap` (the sweeps) reduce_window's
+    gradient became an indexed scatter that took ~15% of the vmapped sweep.
+    """
+    m, h, w, c = x.shape
+    win = x.reshape(m, h // 2, 2, w // 2, 2, c).transpose(0, 1, 3, 2, 4, 5).reshape(m, h // 2, w // 2, 4, c)
+    first = jax.lax.stop_gradient(jnp.argmax(win, axis=3))
+    onehot = (first[:, :, :, None, :] == jnp.arange(4)[:, None]).astype(x.dtype)
+    return jnp.sum(win * onehot, axis=3)
+
+
 class Conv3x3(nn.Module):
     """`nn.Conv(features, (3, 3), padding=1)` (same 'kernel'/'bias' names, shapes, initialisers)
     computed by `conv3x3`."""
@@ -312,7 +327,7 @@ class MaskCNN(nn.Module):
         c1, c2, c3 = self.channels
         x = masks[..., None]  # NHWC
         x = nn.relu(Conv3x3(c1, name="conv1")(x))
-        x = nn.max_pool(x, (2, 2), strides=(2, 2))
+        x = max_pool_2x2(x)
         x = nn.relu(Conv3x3(c2, name="conv2")(x))
         x = Conv3x3(c3, name="conv3")(x)
         x = Conv3x3(1, name="conv4")(x)
