@@ -6,7 +6,7 @@ used on its own.
 
 from __future__ import annotations
 
-import importlib
+from halo_jax._lazy import lazy_exports
 
 _EXPORTS = {
     "Episode": "halo_jax.data.episode",
@@ -21,10 +21,4 @@ _EXPORTS = {
     "write_features": "halo_jax.data.features",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(_EXPORTS[name]), name)
-    raise AttributeError(f"module 'halo_jax.data' has no attribute {name!r}")
+__getattr__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -5,7 +5,7 @@ Names are exported lazily so that importing one module does not build the others
 
 from __future__ import annotations
 
-import importlib
+from halo_jax._lazy import lazy_exports
 
 _EXPORTS = {
     "load_encoder": "halo_jax.nn.dinov2",
@@ -14,10 +14,4 @@ _EXPORTS = {
     "ActionGridConfig": "halo_jax.nn.reward_model",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(_EXPORTS[name]), name)
-    raise AttributeError(f"module 'halo_jax.nn' has no attribute {name!r}")
+__getattr__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -5,7 +5,7 @@ Names are exported lazily so importing one submodule does not import the others.
 
 from __future__ import annotations
 
-import importlib
+from halo_jax._lazy import lazy_exports
 
 _EXPORTS = {
     "DatasetConfig": "halo_jax.reward.dataset",
@@ -17,10 +17,4 @@ _EXPORTS = {
     "run_sweep": "halo_jax.reward.sweep",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(_EXPORTS[name]), name)
-    raise AttributeError(f"module 'halo_jax.reward' has no attribute {name!r}")
+__getattr__, __all__ = lazy_exports(__name__, _EXPORTS)

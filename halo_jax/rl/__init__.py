@@ -5,7 +5,7 @@ Names are exported lazily so importing `halo_jax.rl` stays cheap.
 
 from __future__ import annotations
 
-import importlib
+from halo_jax._lazy import lazy_exports
 
 _EXPORTS = {
     "TransitionConfig": "halo_jax.rl.transitions",
@@ -27,10 +27,4 @@ _EXPORTS = {
     "fit": "halo_jax.rl.train",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(_EXPORTS[name]), name)
-    raise AttributeError(f"module 'halo_jax.rl' has no attribute {name!r}")
+__getattr__, __all__ = lazy_exports(__name__, _EXPORTS)
