@@ -15,7 +15,7 @@ def register(sub) -> None:
                     "and manifest.json into --out. Rerunning with the same --out resumes: finished stages "
                     "are skipped.")
     p.add_argument("--preset", default="demo", choices=PRESET_NAMES,
-                   help="sizes of every stage: demo (make demo; aimed at 15 min on 2 idle CPU cores), paper (the paper's "
+                   help="sizes of every stage: demo (make demo; ~10 min on 2 idle CPU cores, cold cache), paper (the paper's "
                         "sizes, DINOv2 ViT-S/14; needs --weights), tiny (the test suite)")
     p.add_argument("--out", default=None, help="run directory (default results/<preset>)")
     p.add_argument("--weights", default=None,

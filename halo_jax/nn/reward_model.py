@@ -268,7 +268,7 @@ class EncoderLayer(nn.Module):
 
 
 def conv3x3(x, kernel, bias):
-    """3x3 cross-correlation, zero padding 1, stride 1, as one matmul: `lax.conv` exactly.
+    """3x3 cross-correlation, zero padding 1, stride 1, as one matmul: `lax.conv` to float rounding.
 
     x (M, H, W, C_in), kernel (3, 3, C_in, C_out), bias (C_out,) -> (M, H, W, C_out).
     Each output row is (3 padded input rows, flattened) @ a block-Toeplitz (3 (W+2) C_in, W C_out)
