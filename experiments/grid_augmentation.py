@@ -34,6 +34,7 @@ def main(argv=None) -> int:
     from halo_jax.benchmark import evaluate as E
     from halo_jax.benchmark.pipeline import BenchmarkContext, _episode_dirs, _key, make_encoder
     from halo_jax.benchmark.presets import get_preset
+    from halo_jax.benchmark.table import SCENARIOS
     from halo_jax.data.episode import read_episode
     from halo_jax.data.features import read_features
     from halo_jax.errors import InputError
@@ -84,7 +85,7 @@ def main(argv=None) -> int:
                                        act=load_policy(row["bundle"]).act)
         rec = E.run_method(policy, worlds, np.zeros((n,), np.float32), key, E.sim_config(ev, robot, p.encoder_camera))
         m = E.trial_metrics(rec, expert)
-        table = E.summarise({"halo_iql": m}, tuple(ev.scenarios), ev.trials, _scenario_keys())
+        table = E.summarise({"halo_iql": m}, tuple(ev.scenarios), ev.trials, SCENARIOS)
         row["closed_loop"] = {s: dataclasses.asdict(c["halo_iql"]) for s, c in table.items()}
         row["success_pct_all"] = float(100 * np.mean(m["success"]))
 
@@ -93,12 +94,6 @@ def main(argv=None) -> int:
     atomic_write_text(out / "grid_augmentation.md", md)
     print(md)
     return 0
-
-
-def _scenario_keys():
-    from halo_jax.benchmark.table import SCENARIOS
-
-    return SCENARIOS
 
 
 def _fmt(x, spec=".3f"):

@@ -55,7 +55,6 @@ def bench_train_step() -> dict:
 def bench_infer() -> dict:
     """Reward-model inference, 1 frame x 25 actions, eval mode -> ms p50."""
     import jax
-    import jax.numpy as jnp
 
     from halo_jax.nn.reward_model import RewardModel
 
@@ -80,7 +79,6 @@ def bench_sweep() -> dict:
     import time
 
     import jax
-    import jax.numpy as jnp
 
     from halo_jax.nn.reward_model import RewardModelConfig
     from halo_jax.reward.sweep import stack_runs, sweep_grid

@@ -33,6 +33,7 @@ from typing import Callable
 import numpy as np
 
 from halo_jax.errors import InputError
+from halo_jax.io import atomic_write_text
 
 __all__ = ["STAGES", "BenchmarkContext", "run_benchmark", "stage_done", "read_manifest"]
 
@@ -50,13 +51,7 @@ PACKAGES = ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "chex", "numpy
 
 
 def _write_json(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, default=str)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(obj, indent=1, default=str) + "\n", fsync=True)
 
 
 def _versions() -> dict:
@@ -448,8 +443,6 @@ def _policy_stage(name: str):
 
 def stage_evaluate(ctx: BenchmarkContext) -> dict:
     """Closed loop: every method and the expert in the same randomised trials of every scenario."""
-    import jax
-
     from halo_jax.benchmark import evaluate as E
     from halo_jax.export import load_policy, load_reward
     from halo_jax.sim.expert import run_expert

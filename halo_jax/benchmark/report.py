@@ -12,14 +12,13 @@
 
 from __future__ import annotations
 
-import io
 import json
 import shutil
 from pathlib import Path
 
 import numpy as np
 
-from halo_jax.io import atomic_write_bytes
+from halo_jax.io import atomic_write_bytes, save_figure
 
 __all__ = ["write_report", "load_table", "summary_text"]
 
@@ -37,11 +36,7 @@ def _plt():
 
 
 def _save_fig(fig, path: Path, dpi: int = 110) -> None:
-    plt = _plt()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    save_figure(fig, path, dpi=dpi, bbox_inches="tight")
 
 
 def load_table(run_dir) -> dict:

@@ -51,7 +51,6 @@ def project_trajectories(actions, camera, horizon_s: float = 3.0, dt: float = 0.
 
 
 def run(args) -> int:
-    import os
     from pathlib import Path
 
     import matplotlib
@@ -64,6 +63,7 @@ def run(args) -> int:
     from halo_jax.data.episode import read_episode
     from halo_jax.data.features import EvalTransform, eval_transform, read_features
     from halo_jax.errors import InputError
+    from halo_jax.io import save_figure
     from halo_jax.export import load_reward
     from halo_jax.reward.dataset import preference_targets
 
@@ -116,9 +116,6 @@ def run(args) -> int:
     sm = plt.cm.ScalarMappable(cmap=cmap)
     fig.colorbar(sm, ax=axes.ravel().tolist(), shrink=0.6, label="normalised reward / rank (1 = best); dashed = reference")
     out = Path(args.out) if args.out else Path(args.episode) / "reward_frames.png"
-    tmp = out.with_name(f".{out.name}.tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, out)
+    save_figure(fig, out, dpi=90)
     print(str(out))
     return 0

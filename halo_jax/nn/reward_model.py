@@ -14,7 +14,6 @@ crop 224 x 224: DINOv2's eval transform), so a mask cell and a patch see the sam
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
 
 import flax.linen as nn
 import jax

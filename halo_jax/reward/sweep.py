@@ -11,7 +11,6 @@ from __future__ import annotations
 import csv
 import itertools
 import json
-import os
 from pathlib import Path
 
 import jax
@@ -19,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from halo_jax.errors import InputError
-from halo_jax.io import atomic_write_text
+from halo_jax.io import atomic_write_text, save_figure
 from halo_jax.reward.train import TrainConfig, default_hparams, make_train
 
 __all__ = ["sweep_grid", "run_sweep", "write_sweep_report", "load_grid_file"]
@@ -120,7 +119,4 @@ def write_sweep_report(rows: list[dict], history: dict, out_dir) -> None:
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=6)
     fig.tight_layout()
-    tmp = out / ".sweep_curves.tmp.png"
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, out / "sweep_curves.png")
+    save_figure(fig, out / "sweep_curves.png", dpi=90)

@@ -41,7 +41,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from halo_jax.errors import InputError
-from halo_jax.io import save_figure, write_jsonl
+from halo_jax.io import atomic_write_text, save_figure, write_jsonl
 from halo_jax.losses import LossWeights, halo_loss
 from halo_jax.metrics import kendall_tau, top1_accuracy
 from halo_jax.nn.reward_model import RewardModel, RewardModelConfig
@@ -594,7 +594,7 @@ def fit(config: TrainConfig, dataset: PreferenceDataset, out_dir, *, key=None, h
 
     meta_base = {"config": config.to_dict(), "hparams": {k: float(v) for k, v in hparams.items()},
                  "dataset": dataset.summary(), "batch_size": bsz, "steps_per_epoch": spe}
-    (out_dir / "config.json").write_text(json.dumps(meta_base, indent=2, default=str) + "\n")
+    atomic_write_text(out_dir / "config.json", json.dumps(meta_base, indent=2, default=str) + "\n")
 
     mgr = _checkpoint_manager(out_dir, config)
     history: list[dict] = []

@@ -18,7 +18,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import os
 import time
 from functools import partial
 from pathlib import Path
@@ -29,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from halo_jax.errors import InputError
-from halo_jax.io import save_figure, write_jsonl
+from halo_jax.io import atomic_write_text, save_figure, write_jsonl
 from halo_jax.rl.common import Networks
 from halo_jax.rl.iql import IQLConfig, init_iql, iql_update_k
 from halo_jax.rl.td3bc import TD3BCConfig, init_td3bc, td3bc_update_k
@@ -276,9 +275,7 @@ def fit(data, out_dir, config: TrainConfig, nets: Networks, algo_config=None, *,
             raise InputError(f"{out_dir}: holds a run with a different configuration; use a new --out")
         agents, loop_key = restored["state"]["agents"], restored["state"]["loop_key"]
         history, step = list(meta["history"]), int(meta["step"])
-    tmp = out_dir / ".config.json.tmp"
-    tmp.write_text(json.dumps(run_meta, indent=2) + "\n")
-    os.replace(tmp, out_dir / "config.json")
+    atomic_write_text(out_dir / "config.json", json.dumps(run_meta, indent=2) + "\n")
 
     def save():
         mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave({"agents": agents, "loop_key": loop_key}),

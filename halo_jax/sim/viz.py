@@ -10,7 +10,7 @@ import io
 
 import numpy as np
 
-from halo_jax.io import atomic_write_bytes
+from halo_jax.io import atomic_write_bytes, save_figure
 
 __all__ = ["draw_map", "save_map_png", "save_episode_gif"]
 
@@ -100,10 +100,7 @@ def save_map_png(path, world, *, ped_tracks=None, trajectories=None, robot_width
         ax.set_title(title)
     if trajectories:
         ax.legend(loc="upper left", fontsize=7, framealpha=0.8)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    save_figure(fig, path, dpi=dpi, bbox_inches="tight")
 
 
 def save_episode_gif(path, world, frames, poses, *, ped_tracks=None, every: int = 2, fps: float = 5.0,
