@@ -32,7 +32,9 @@ def _batch(b: int, seed: int = 0):
 
 @workload("reward_train_step")
 def bench_train_step() -> dict:
-    """Reward-model training step, B = 64 frames x 25 actions, masks in-graph, dropout on -> frames/s."""
+    """Reward-model training step, B = 64 frames x 25 actions (4-frame gradient chunks on CPU), masks in-graph, dropout on -> frames/s."""
+    import dataclasses
+
     import jax
 
     from halo_jax.reward.train import TrainConfig, default_hparams, make_functions
@@ -43,12 +45,14 @@ def bench_train_step() -> dict:
     state = jax.jit(fns.init)(jax.random.key(0), default_hparams(cfg), batch)
     key = fns.step_key(jax.random.key(1), 0)
     step = jax.jit(fns.step)
-    flops = _flops(step.lower(state, batch, key).compile())
+    # XLA's cost analysis counts a loop body once, so the FLOPs come from the one-chunk step.
+    whole = make_functions(dataclasses.replace(cfg, micro_batch=0), 64, 0)
+    flops = _flops(jax.jit(whole.step).lower(state, batch, key).compile())
     times = time_calls(lambda s: step(s, batch, key)[1], state, warmup=1, repeats=3)
     t = median(times)
     return {"value": 64 / t, "unit": "frames/s", "shapes": {"features": [64, 256, 384], "actions": [64, 25, 2]},
             "median_s": t, "gflop_per_step": flops / 1e9, "gflop_s": flops / t / 1e9,
-            "dropout_rng": cfg.dropout_rng}
+            "dropout_rng": cfg.dropout_rng, "micro_batch": fns.micro_batch}
 
 
 @workload("reward_infer")

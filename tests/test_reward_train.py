@@ -39,6 +39,35 @@ def test_schedule_is_warmup_then_warm_restarts():
     assert float(s(30 + 250 + 500)) == pytest.approx(1.0)  # second cycle is twice as long
 
 
+def test_chunked_step_equals_the_whole_batch_step():
+    """micro_batch chunks: same update as one pass over the batch (dropout off, so both see the
+    same function); with dropout on, each chunk draws its own masks."""
+    import dataclasses
+
+    from halo_jax.reward.dataset import preference_targets
+    from halo_jax.reward.train import make_functions
+
+    rng = np.random.default_rng(0)
+    refs = np.stack([rng.uniform(0.3, 1.2, 8), rng.uniform(-0.6, 0.6, 8)], -1)
+    acts, ranks, targets = preference_targets(refs, rng.random((8, 5)) < 0.5)
+    batch = {"features": rng.normal(size=(8, 256, 384)).astype(np.float16), "actions": acts, "rankings": ranks,
+             "targets": targets}
+    no_drop = dataclasses.replace(TINY, transformer_dropout=0.0, head_dropout=0.0)
+    out = {}
+    for model in (no_drop, TINY):
+        for micro in (0, 2):
+            cfg = dataclasses.replace(SMALL_RUN, model=model, batch_size=8, micro_batch=micro)
+            fns = make_functions(cfg, 8, 0)
+            state = jax.jit(fns.init)(jax.random.key(0), default_hparams(cfg), batch)
+            out[model is TINY, micro] = jax.jit(fns.step)(state, batch, fns.step_key(jax.random.key(1), 0))
+    whole, chunked = out[False, 0], out[False, 2]
+    for x, y in zip(jax.tree.leaves(whole), jax.tree.leaves(chunked)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=2e-6)
+    assert float(whole[1]["optim/grad_norm"]) > 0
+    # Dropout on: the chunked step's masks differ from the whole batch's, so its loss does too.
+    assert abs(float(out[True, 0][1]["loss/total"]) - float(out[True, 2][1]["loss/total"])) > 1e-6
+
+
 def test_host_loop_both_data_paths_equal_the_in_graph_run(tmp_path):
     ds = load_preference_dataset(_episodes(tmp_path), TINY, SMALL_RUN.data)
     key, hp = jax.random.key(3), default_hparams(SMALL_RUN)
@@ -140,7 +169,7 @@ acts, ranks, targets = preference_targets(refs, rng.random((8, 5)) < 0.5)
 batch = {{"features": rng.normal(size=(8, 256, 384)).astype(np.float16), "actions": acts, "rankings": ranks,
          "targets": targets}}
 import dataclasses
-cfg = dataclasses.replace(SMALL_RUN, batch_size=8)
+cfg = dataclasses.replace(SMALL_RUN, batch_size=8, micro_batch=4)  # 2 chunks of 4, one row per device
 fns = make_functions(cfg, 8, 0, 4)
 assert fns.batch_size == 8
 state = jax.jit(fns.init)(jax.random.key(0), default_hparams(cfg), batch)

@@ -126,6 +126,38 @@ def test_grid_q_loss_vmaps_over_the_grid():
     np.testing.assert_allclose(full, np.mean(singles), rtol=1e-5)
 
 
+@pytest.mark.parametrize("algo, grid", [("iql", 0), ("iql", 5), ("td3bc", 0)])
+def test_chunked_critic_update_equals_the_whole_batch(algo, grid):
+    """micro_batch = 2 (4 chunks of the 8 frames) gives the whole-batch update and metrics."""
+    import dataclasses
+
+    cfg = IQLConfig() if algo == "iql" else TD3BCConfig()
+    init = init_iql if algo == "iql" else init_td3bc
+    update = jax.jit(iql_update if algo == "iql" else td3bc_update)
+    agent = jax.jit(lambda k: init(k, cfg, NETS, grid))(jax.random.key(0))
+    b = _batch(jax.random.key(5), n=8, grid=grid)
+    outs = []
+    for micro in (0, 2):
+        a = agent.replace(config=dataclasses.replace(cfg, micro_batch=micro))
+        a, info = update(a, b)
+        if algo == "td3bc":
+            a, info = update(a, b)  # the second update also takes the actor step
+        outs.append((a, info))
+    (whole, wi), (chunked, ci) = outs
+    # The optimiser states hold the gradients (Adam's moments); compare them rather than the
+    # parameters, where Adam's first step turns float noise on ~zero gradients into lr-sized moves.
+    opts = ("actor_opt", "value_opt", "critic_opt") if algo == "iql" else ("actor_opt", "critic_opt")
+    for name in opts:
+        for x, y in zip(jax.tree.leaves(getattr(whole, name)), jax.tree.leaves(getattr(chunked, name))):
+            x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+            np.testing.assert_allclose(y, x, rtol=1e-4, atol=1e-4 * np.abs(x).max() + 1e-30, err_msg=name)
+    assert any(np.abs(np.asarray(x)).max() > 0 for x in jax.tree.leaves(whole.critic_opt))
+    assert set(wi) == set(ci)
+    for k in wi:
+        np.testing.assert_allclose(float(ci[k]), float(wi[k]), rtol=1e-4, atol=1e-6, err_msg=k)
+    assert float(wi["critic/q_min"]) < float(wi["critic/q_mean"]) < float(wi["critic/q_max"])
+
+
 def _known_answer_data():
     """Two kinds of frame; in A turning left is good (+1) and right bad (-1), in B the reverse.
     The data log both actions equally often, so behaviour cloning alone would go straight."""

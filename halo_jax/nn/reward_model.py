@@ -22,7 +22,8 @@ import numpy as np
 
 from halo_jax.geometry import CameraConfig, trajectory_masks
 
-__all__ = ["RewardModelConfig", "ActionGridConfig", "RewardModel", "MaskCNN", "aggregate", "model_camera"]
+__all__ = ["RewardModelConfig", "ActionGridConfig", "RewardModel", "MaskCNN", "aggregate", "model_camera",
+           "train_bytes_per_frame"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,6 +143,24 @@ def model_camera(config: RewardModelConfig) -> CameraConfig:
     short side -> 256, centre crop 224; for a smaller image_size the same ratio, e.g. 128 / 112)."""
     size = int(config.image_size)
     return CameraConfig.preset(config.camera).encoder_view(size, int(round(size * 256 / 224)))
+
+
+def train_bytes_per_frame(config: RewardModelConfig, n_actions: int) -> int:
+    """Estimated activation memory of one training forward + backward pass per frame (bytes).
+
+    Per Transformer layer N (10 d + 2 m) + 2 H N^2 floats (the saved inputs of LayerNorms,
+    qkv, attention logits and probabilities, projections and the MLP), the f32 copy of the
+    input features, and 17 floats per mask pixel per action (the mask CNN's activations and
+    their block-Toeplitz operands), times 1.3 for XLA's transients. Within 10% of XLA:CPU's
+    `memory_analysis()` temp size per frame for the paper's and the demo's reward-model steps
+    and within a factor of 2 for the IQL critics (tests check a factor of 2). The gradient
+    chunking of `halo_jax.microbatch` sizes its chunks from it.
+    """
+    n, d, m, h = config.num_patches, config.d_model, config.mlp_dim, config.num_heads
+    layer = n * (10 * d + 2 * m) + 2 * h * n * n
+    inputs = 2 * n * config.feature_dim
+    masks = 17 * config.mask_hw[0] * config.mask_hw[1] * int(n_actions)
+    return int(1.3 * 4 * (config.num_layers * layer + inputs + masks))
 
 
 @jax.custom_vjp

@@ -44,7 +44,8 @@ from halo_jax.errors import InputError
 from halo_jax.io import atomic_write_text, save_figure, write_jsonl
 from halo_jax.losses import LossWeights, halo_loss
 from halo_jax.metrics import kendall_tau, top1_accuracy
-from halo_jax.nn.reward_model import RewardModel, RewardModelConfig
+from halo_jax.microbatch import accumulate, auto_micro_batch, merge, num_chunks
+from halo_jax.nn.reward_model import RewardModel, RewardModelConfig, train_bytes_per_frame
 from halo_jax.reward.dataset import DatasetConfig, PreferenceDataset
 
 __all__ = [
@@ -87,6 +88,12 @@ class TrainConfig:
         uses the run key as is). Each dropout layer draws 64 bits from it and hashes them with
         the element index (`halo_jax.nn.reward_model.hash_dropout`), so the choice costs nothing
         per element either way.
+      micro_batch: frames per gradient chunk (ours: None = on CPU as many frames as fit 128 MiB
+        of activations, 4 for the paper's model; the whole batch on a GPU; 0 = the whole batch).
+        The step takes the batch's mean gradient over chunks of this many frames in a
+        `lax.scan` (`halo_jax.microbatch`): the same gradient up to float rounding, with one
+        chunk's activations in memory instead of the batch's, which on CPU avoids re-faulting a
+        1.8 GB buffer per step (~20% faster at B = 64). Each chunk draws its own dropout masks.
       prefetch: batches the streamed path's host thread keeps ready (ours: 2).
       plot_every: epochs between redraws of curves.png (ours: 10; always at the end).
     """
@@ -109,6 +116,7 @@ class TrainConfig:
     checkpoint_every: int = 500
     keep_checkpoints: int = 3
     dropout_rng: str = "rbg"
+    micro_batch: int | None = None
     prefetch: int = 2
     plot_every: int = 10
 
@@ -203,6 +211,7 @@ class TrainFunctions(NamedTuple):
     n_eval_chunks: int
     schedule: Callable
     init: Callable
+    micro_batch: int
     step: Callable
     eval_sums: Callable
     finish_epoch: Callable
@@ -250,10 +259,24 @@ def make_functions(config: TrainConfig, n_train: int, n_val: int, n_devices: int
                                focal_weight=hp["focal_weight"])
         return loss, (info, rewards)
 
+    try:
+        micro = auto_micro_batch(config.micro_batch, train_bytes_per_frame(config.model, config.data.grid.size))
+    except ValueError as err:
+        raise InputError(str(err)) from None
+
     def step(state: TrainState, batch, key):
-        """One AdamW step on a batch: (state, batch, key) -> (state, metrics). No-op once stopped."""
+        """One AdamW step on a batch: (state, batch, key) -> (state, metrics). No-op once stopped.
+
+        The gradient is the batch mean, accumulated over `config.micro_batch`-frame chunks."""
         hp = state.hparams
-        grads, (info, rewards) = jax.grad(loss_fn, has_aux=True)(state.params, batch, key, hp)
+        k = num_chunks(batch["actions"].shape[0], micro, n_devices)
+
+        def chunk_loss(params, chunk, j, key, hp):
+            return loss_fn(params, chunk, key if k == 1 else jax.random.fold_in(key, j), hp)
+
+        (_, (info, rewards)), grads = accumulate(chunk_loss, k)(state.params, batch, key, hp)
+        info = jax.tree.map(lambda v: jnp.mean(v, axis=0), info)
+        rewards = merge(rewards)
         lr = hp["learning_rate"] * schedule(state.step)
         opt_state = state.opt_state._replace(hyperparams={
             **state.opt_state.hyperparams, "learning_rate": lr, "weight_decay": hp["weight_decay"]})
@@ -299,7 +322,7 @@ def make_functions(config: TrainConfig, n_train: int, n_val: int, n_devices: int
         # A per-step key of the cheaper implementation, derived from the threefry run key.
         return jax.random.wrap_key_data(jax.random.bits(k, (4,), jnp.uint32), impl=config.dropout_rng)
 
-    return TrainFunctions(model, bsz, spe, ebs, n_chunks, schedule, init, step, eval_sums, finish_epoch,
+    return TrainFunctions(model, bsz, spe, ebs, n_chunks, schedule, init, micro, step, eval_sums, finish_epoch,
                           permutation, step_key)
 
 

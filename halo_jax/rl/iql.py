@@ -14,7 +14,9 @@ rewards, the recorded s'); V and the actor read the recorded action only.
 
 Cost notes (the Q networks dominate; see docs/rl.md for the measured effect of each):
 - the twin critics are stacked parameters applied in one graph (`twin_q`);
-- the trajectory masks are computed once per batch and shared by the online and target twins;
+- the trajectory masks are computed once per frame and shared by the online and target twins;
+- the critics' gradient is accumulated over chunks of a few frames on CPU (`IQLConfig.micro_batch`),
+  which keeps XLA:CPU from re-faulting a 1.4 GB temporary buffer on every update;
 - per frame the Transformer runs once and is shared by all A actions (the grid's 25).
 """
 
@@ -29,7 +31,9 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from halo_jax.microbatch import accumulate, auto_micro_batch, combine_info, merge, num_chunks
 from halo_jax.nn.policy import action_masks, gaussian_log_prob, init_twin, twin_q
+from halo_jax.nn.reward_model import train_bytes_per_frame
 from halo_jax.rl.common import Networks, batch_actions, dummy_batch, soft_update
 
 __all__ = ["IQLConfig", "IQLAgent", "expectile_loss", "value_loss", "critic_loss", "actor_loss",
@@ -50,6 +54,10 @@ class IQLConfig:
       max_steps: length of the actor's cosine schedule (updates; CORL: max_timesteps, 1e6;
         the trainer sets it to the run's number of updates).
       num_critics: twin critics (CORL: 2).
+      micro_batch: frames per chunk of the critics' gradient (ours: None = on CPU as many as fit
+        128 MiB of the critics' activations, 4 for the paper's networks; the whole batch on a
+        GPU; 0 = the whole batch). The Q loss and V's target are per-frame, so the
+        chunked update equals the whole-batch one up to float rounding (`halo_jax.microbatch`).
     """
 
     expectile: float = 0.7
@@ -62,6 +70,7 @@ class IQLConfig:
     critic_lr: float = 3e-4
     max_steps: int = 1_000_000
     num_critics: int = 2
+    micro_batch: int | None = None
 
     def optimizers(self):
         """(actor, value, critic) optax transformations; the actor's learning rate follows
@@ -142,17 +151,26 @@ def iql_update(agent: IQLAgent, batch: dict):
     """One IQL update: (agent, batch) -> (agent, info of scalars). Pure; jit it (or scan it)."""
     c, nets = agent.config, agent.nets
     opt_a, opt_v, opt_q = c.optimizers()
-    actions, _, ref = batch_actions(batch)
-    masks = action_masks(actions, nets.config, nets.camera)  # once per batch, shared below
-    target_qs = twin_q(nets.q, agent.target_critic, batch["features"], batch["goal"],
-                       actions[:, ref:ref + 1], masks[:, ref:ref + 1])[..., 0]
-    target_q = jax.lax.stop_gradient(jnp.min(target_qs, axis=0))
     next_v = jax.lax.stop_gradient(nets.value.apply(agent.value, batch["next_features"], batch["next_goal"]))
+
+    def critic_chunk(critic, chunk, j):
+        # The twin critics (online with gradient, target without) on a chunk of the batch.
+        actions, _, ref = batch_actions(chunk)
+        masks = action_masks(actions, nets.config, nets.camera)  # once per chunk, shared below
+        target_qs = twin_q(nets.q, agent.target_critic, chunk["features"], chunk["goal"],
+                           actions[:, ref:ref + 1], masks[:, ref:ref + 1])[..., 0]
+        loss, info = critic_loss(critic, nets, chunk, chunk["next_v"], c.discount, masks)
+        return loss, (info, jax.lax.stop_gradient(jnp.min(target_qs, axis=0)))
+
+    n_act = batch_actions(batch)[0].shape[1]
+    micro = auto_micro_batch(c.micro_batch, c.num_critics * train_bytes_per_frame(nets.config.trunk, n_act))
+    k = num_chunks(batch["action"].shape[0], micro)
+    chunked = {key: v for key, v in batch.items() if key not in ("next_features", "next_goal")}
+    (_, (q_info, target_q)), q_grad = accumulate(critic_chunk, k)(agent.critic, dict(chunked, next_v=next_v))
+    q_info, target_q = combine_info(q_info), merge(target_q)
 
     (_, (v_info, adv)), v_grad = jax.value_and_grad(value_loss, has_aux=True)(
         agent.value, nets, batch, target_q, c.expectile)
-    (_, q_info), q_grad = jax.value_and_grad(critic_loss, has_aux=True)(
-        agent.critic, nets, batch, next_v, c.discount, masks)
     (_, a_info), a_grad = jax.value_and_grad(actor_loss, has_aux=True)(
         agent.actor, nets, batch, adv, c.beta, c.exp_adv_max)
 

@@ -25,7 +25,9 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from halo_jax.microbatch import accumulate, auto_micro_batch, combine_info, merge, num_chunks
 from halo_jax.nn.policy import action_masks, init_twin, twin_q
+from halo_jax.nn.reward_model import train_bytes_per_frame
 from halo_jax.rl.common import Networks, batch_actions, dummy_batch, soft_update
 
 __all__ = ["TD3BCConfig", "TD3BCAgent", "td3bc_critic_loss", "td3bc_actor_loss", "init_td3bc",
@@ -48,6 +50,11 @@ class TD3BCConfig:
       actor_lr, critic_lr: Adam learning rates, constant (paper appendix: 1e-4 "kept constant";
         CORL's default is 3e-4).
       num_critics: twin critics (CORL: 2).
+      micro_batch: frames per chunk of the critics' gradient (ours: None = on CPU as many as fit
+        128 MiB of the critics' activations, the whole batch on a GPU; 0 = the whole batch). The
+        critic loss is per-frame, so the chunked update equals the whole-batch one up to float
+        rounding (`halo_jax.microbatch`); the actor's lambda = alpha / mean|Q| couples the
+        batch's frames, so the actor step is never chunked.
     """
 
     alpha: float = 2.5
@@ -59,6 +66,7 @@ class TD3BCConfig:
     actor_lr: float = 1e-4
     critic_lr: float = 1e-4
     num_critics: int = 2
+    micro_batch: int | None = None
 
     def optimizers(self):
         return optax.adam(self.actor_lr), optax.adam(self.critic_lr)
@@ -125,13 +133,22 @@ def td3bc_update(agent: TD3BCAgent, batch: dict):
     next_pi, _ = nets.policy.apply(agent.target_actor, batch["next_features"], batch["next_goal"])
     noise = jnp.clip(jax.random.normal(k_noise, next_pi.shape) * c.policy_noise, -c.noise_clip, c.noise_clip)
     next_action = jnp.clip(next_pi + noise, -1.0, 1.0)
-    tq = twin_q(nets.q, agent.target_critic, batch["next_features"], batch["next_goal"], next_action[:, None, :])
-    target_q = jax.lax.stop_gradient(jnp.min(tq[..., 0], axis=0))
 
-    actions, _, _ = batch_actions(batch)
-    masks = action_masks(actions, nets.config, nets.camera)
-    (_, q_info), q_grad = jax.value_and_grad(td3bc_critic_loss, has_aux=True)(
-        agent.critic, nets, batch, target_q, c.discount, masks)
+    def critic_chunk(critic, chunk, j):
+        # Target twins on (s', a') and the online twins' TD loss, for a chunk of the batch.
+        tq = twin_q(nets.q, agent.target_critic, chunk["next_features"], chunk["next_goal"],
+                    chunk["next_action"][:, None, :])
+        target_q = jax.lax.stop_gradient(jnp.min(tq[..., 0], axis=0))
+        actions, _, _ = batch_actions(chunk)
+        masks = action_masks(actions, nets.config, nets.camera)
+        loss, info = td3bc_critic_loss(critic, nets, chunk, target_q, c.discount, masks)
+        return loss, (info, target_q)
+
+    n_act = batch_actions(batch)[0].shape[1]
+    micro = auto_micro_batch(c.micro_batch, c.num_critics * train_bytes_per_frame(nets.config.trunk, n_act))
+    k = num_chunks(batch["action"].shape[0], micro)
+    (_, (q_info, target_q)), q_grad = accumulate(critic_chunk, k)(agent.critic, dict(batch, next_action=next_action))
+    q_info, target_q = combine_info(q_info), merge(target_q)
     upd, critic_opt = opt_q.update(q_grad, agent.critic_opt, agent.critic)
     critic = optax.apply_updates(agent.critic, upd)
 
