@@ -6,9 +6,13 @@ from halo_jax.bench import median, time_calls, workload
 
 
 def _iql_rate(grid: int) -> dict:
+    import dataclasses
+
     import jax
     import jax.numpy as jnp
 
+    from halo_jax.microbatch import auto_micro_batch
+    from halo_jax.nn.reward_model import train_bytes_per_frame
     from halo_jax.rl.common import Networks, dummy_batch
     from halo_jax.rl.iql import IQLConfig, init_iql, iql_update
 
@@ -24,6 +28,11 @@ def _iql_rate(grid: int) -> dict:
     if grid:
         b["grid_actions"] = jax.random.uniform(k[3], b["grid_actions"].shape, minval=-1, maxval=1)
     step = jax.jit(iql_update, donate_argnums=0)
+    # XLA's cost analysis counts a loop body once, so the FLOPs come from the one-chunk update.
+    whole = agent.replace(config=dataclasses.replace(agent.config, micro_batch=0))
+    ca = jax.jit(iql_update).lower(whole, b).compile().cost_analysis()
+    ca = (ca[0] if ca else {}) if isinstance(ca, (list, tuple)) else (ca or {})
+    flops = float(ca.get("flops", float("nan")))
     state = {"agent": agent}
 
     def call(batch):
@@ -34,7 +43,9 @@ def _iql_rate(grid: int) -> dict:
     return {"value": 1.0 / median(times), "unit": "updates/s",
             "shapes": {"batch": batch_size, "features": [batch_size, 256, 384], "grid": grid,
                        "q_layers": nets.config.trunk.num_layers, "d_model": nets.config.trunk.d_model},
-            "median_s": median(times)}
+            "median_s": median(times), "gflop_per_update": flops / 1e9, "gflop_s": flops / median(times) / 1e9,
+            "micro_batch": auto_micro_batch(agent.config.micro_batch,
+                                            agent.config.num_critics * train_bytes_per_frame(nets.config.trunk, grid or 1))}
 
 
 @workload("iql_update")

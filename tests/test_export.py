@@ -98,6 +98,7 @@ def test_train_export_show_commands(tmp_path, capsys):
         (["show-reward", str(bundle), eps[0], "--frames", "9"], "out of range"),
         (["train-reward", eps[0], "--out", str(tmp_path / "solo"), "--no-progress", *tiny], "at least 2 episodes"),
         (["train-reward", *eps, "--out", str(tmp_path / "z"), "--lr", "-1", "--no-progress"], "--lr"),
+        (["train-reward", *eps, "--out", str(tmp_path / "z"), "--micro-batch", "-2", "--no-progress"], "--micro-batch"),
     ]:
         capsys.readouterr()
         assert main(argv) == 2, argv

@@ -61,4 +61,7 @@ def test_cli_bad_input_exit_2_one_line(tmp_path, capsys):
     rc = main(["train-policy", str(tmp_path), "--out", str(tmp_path / "run"), "--steps", "7", "--updates-per-call", "2"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "--steps" in err[0]
+    rc = main(["train-policy", str(tmp_path), "--out", str(tmp_path / "run"), "--micro-batch", "-1"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "--micro-batch" in err[0]
     assert not (tmp_path / "run").exists()

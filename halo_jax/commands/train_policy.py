@@ -20,6 +20,8 @@ def register(sub) -> None:
     p.add_argument("--eval-every", type=int, default=1000)
     p.add_argument("--checkpoint-every", type=int, default=5000)
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--micro-batch", type=int, default=None, metavar="N",
+                   help="frames per chunk of the critics' gradient (default: sized for the CPU; 0 = whole batch)")
     p.add_argument("--grid-augmentation", action="store_true", help="Q loss over all 25 grid actions per frame")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
@@ -40,7 +42,8 @@ def run(args) -> int:
         raise InputError(f"--batch-size: must be > 0, got {args.batch_size}")
     config = TrainConfig(algo=args.algo, steps=args.steps, batch_size=args.batch_size,
                          updates_per_call=args.updates_per_call, seeds=tuple(args.seeds),
-                         eval_every=args.eval_every, checkpoint_every=args.checkpoint_every)
+                         eval_every=args.eval_every, checkpoint_every=args.checkpoint_every,
+                         micro_batch=args.micro_batch)
     from halo_jax.rl.api import train_policy_run
 
     out = train_policy_run(args.episodes, args.out, config, reward=args.reward, reward_bundle=args.reward_bundle,

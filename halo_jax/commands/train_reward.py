@@ -24,6 +24,8 @@ def add_train_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the split, the init and the batches")
     p.add_argument("--camera", choices=["jackal", "spot"], default="jackal", help="camera preset of the features")
     p.add_argument("--checkpoint-every", type=int, default=500, help="steps between checkpoints (ours: 500)")
+    p.add_argument("--micro-batch", type=int, default=None, metavar="N",
+                   help="frames per gradient chunk (default: sized for the CPU, the whole batch on a GPU; 0 = whole batch)")
     p.add_argument("--data-path", choices=["auto", "in_graph", "streamed"], default="auto",
                    help="features copied to the device once, or streamed from the memory maps (default: auto)")
     p.add_argument("--d-model", type=int, default=None, help="shrink the model (tests/smoke runs): Transformer width")
@@ -47,6 +49,8 @@ def train_config_from_args(args):
             raise InputError(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
     if not args.lr > 0:
         raise InputError(f"--lr: must be > 0, got {args.lr}")
+    if args.micro_batch is not None and args.micro_batch < 0:
+        raise InputError(f"--micro-batch: must be >= 0 (0 = the whole batch), got {args.micro_batch}")
     model = RewardModelConfig(camera=args.camera)
     shrink = {k: v for k, v in (("d_model", args.d_model), ("num_layers", args.layers),
                                 ("num_heads", args.heads), ("mlp_dim", args.mlp_dim)) if v is not None}
@@ -59,7 +63,7 @@ def train_config_from_args(args):
         loss=LossWeights(diversity=args.lambda_div, l2=args.lambda_l2, focal=args.lambda_focal),
         learning_rate=args.lr, weight_decay=args.weight_decay, batch_size=args.batch_size, epochs=args.epochs,
         warmup_epochs=args.warmup_epochs, t0_epochs=args.t0, t_mult=args.t_mult, patience_epochs=args.patience,
-        checkpoint_every=args.checkpoint_every)
+        checkpoint_every=args.checkpoint_every, micro_batch=args.micro_batch)
 
 
 def register(sub) -> None:

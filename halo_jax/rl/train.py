@@ -56,6 +56,8 @@ class TrainConfig:
         always written at the end.
       keep_checkpoints: how many checkpoints orbax keeps (ours: 2).
       val_max: validation transitions evaluated (the first ones; ours: 2048).
+      micro_batch: frames per chunk of the critics' gradient, passed to the algorithm's config
+        (None: sized from the networks on CPU, the whole batch on a GPU; 0: the whole batch).
     """
 
     algo: str = "iql"
@@ -67,6 +69,7 @@ class TrainConfig:
     checkpoint_every: int = 5000
     keep_checkpoints: int = 2
     val_max: int = 2048
+    micro_batch: int | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
@@ -79,6 +82,8 @@ class TrainConfig:
                 raise InputError(f"--{name.replace('_', '-')}: must be a positive multiple of --updates-per-call ({k}), got {v}")
         if not self.seeds:
             raise InputError("--seeds: give at least one seed")
+        if self.micro_batch is not None and self.micro_batch < 0:
+            raise InputError(f"--micro-batch: must be >= 0 (0 = the whole batch), got {self.micro_batch}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,11 +126,11 @@ def make_trainer(config: TrainConfig, nets: Networks, algo_config=None, grid: in
     """Jitted, seed-vmapped init / update / evaluate for `config.algo` (cached: equal arguments
     share the compiled functions, so a resumed run in the same process does not recompile)."""
     if config.algo == "iql":
-        ac = algo_config or IQLConfig(max_steps=config.steps)
+        ac = algo_config or IQLConfig(max_steps=config.steps, micro_batch=config.micro_batch)
         init_one = partial(init_iql, config=ac, nets=nets, grid=grid)
         upd_one = partial(iql_update_k, k=config.updates_per_call, batch_size=config.batch_size)
     else:
-        ac = algo_config or TD3BCConfig()
+        ac = algo_config or TD3BCConfig(micro_batch=config.micro_batch)
         init_one = partial(init_td3bc, config=ac, nets=nets, grid=grid)
         upd_one = partial(td3bc_update_k, k=config.updates_per_call, batch_size=config.batch_size)
     init = jax.jit(jax.vmap(init_one))
