@@ -11,9 +11,7 @@ def _iql_rate(grid: int) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from halo_jax.microbatch import auto_micro_batch
-    from halo_jax.nn.reward_model import train_bytes_per_frame
-    from halo_jax.rl.common import Networks, dummy_batch
+    from halo_jax.rl.common import Networks, critic_chunks, dummy_batch
     from halo_jax.rl.iql import IQLConfig, init_iql, iql_update
 
     on_gpu = jax.devices()[0].platform == "gpu"
@@ -44,8 +42,7 @@ def _iql_rate(grid: int) -> dict:
             "shapes": {"batch": batch_size, "features": [batch_size, 256, 384], "grid": grid,
                        "q_layers": nets.config.trunk.num_layers, "d_model": nets.config.trunk.d_model},
             "median_s": median(times), "gflop_per_update": flops / 1e9, "gflop_s": flops / median(times) / 1e9,
-            "micro_batch": auto_micro_batch(agent.config.micro_batch,
-                                            agent.config.num_critics * train_bytes_per_frame(nets.config.trunk, grid or 1))}
+            "micro_batch": batch_size // critic_chunks(agent.config.micro_batch, agent.config.num_critics, nets, b)}
 
 
 @workload("iql_update")

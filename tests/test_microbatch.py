@@ -35,8 +35,6 @@ def test_auto_micro_batch():
 def test_activation_estimate_tracks_xla_temp_size():
     """train_bytes_per_frame (which sizes the chunks) is within a factor of 2 of XLA's own
     temp-buffer size per frame for a reward-model training step."""
-    import dataclasses
-
     from halo_jax.nn.reward_model import RewardModelConfig, train_bytes_per_frame
     from halo_jax.reward.dataset import preference_targets
     from halo_jax.reward.train import TrainConfig, default_hparams, make_functions

@@ -17,7 +17,7 @@ from halo_jax.geometry import CameraConfig
 
 from halo_jax.nn.policy import GaussianPolicy, NetworkConfig, QNetwork, ValueNetwork
 
-__all__ = ["Networks", "soft_update", "sample_batch", "batch_actions", "dummy_batch", "mean_info"]
+__all__ = ["Networks", "soft_update", "sample_batch", "batch_actions", "critic_chunks", "dummy_batch", "mean_info"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,6 +66,18 @@ def batch_actions(batch: dict):
         g = batch["grid_actions"].shape[1]
         return batch["grid_actions"], batch["grid_rewards"], g // 2
     return batch["action"][:, None, :], batch["reward"][:, None], 0
+
+
+def critic_chunks(micro_batch, num_critics: int, nets: "Networks", batch: dict) -> int:
+    """How many chunks the critics' gradient of this batch is accumulated over
+    (`halo_jax.microbatch`): `micro_batch` frames each, or None to size them from the twin
+    critics' activation estimate on CPU (the whole batch on a GPU)."""
+    from halo_jax.microbatch import auto_micro_batch, num_chunks
+    from halo_jax.nn.reward_model import train_bytes_per_frame
+
+    n_act = batch_actions(batch)[0].shape[1]
+    rows = auto_micro_batch(micro_batch, num_critics * train_bytes_per_frame(nets.config.trunk, n_act))
+    return num_chunks(batch["action"].shape[0], rows)
 
 
 def dummy_batch(config: NetworkConfig, batch_size: int = 1, grid: int = 0) -> dict:

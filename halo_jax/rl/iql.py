@@ -31,10 +31,9 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from halo_jax.microbatch import accumulate, auto_micro_batch, combine_info, merge, num_chunks
+from halo_jax.microbatch import accumulate, combine_info, merge
 from halo_jax.nn.policy import action_masks, gaussian_log_prob, init_twin, twin_q
-from halo_jax.nn.reward_model import train_bytes_per_frame
-from halo_jax.rl.common import Networks, batch_actions, dummy_batch, soft_update
+from halo_jax.rl.common import Networks, batch_actions, critic_chunks, dummy_batch, soft_update
 
 __all__ = ["IQLConfig", "IQLAgent", "expectile_loss", "value_loss", "critic_loss", "actor_loss",
            "init_iql", "iql_update", "iql_update_k"]
@@ -162,9 +161,7 @@ def iql_update(agent: IQLAgent, batch: dict):
         loss, info = critic_loss(critic, nets, chunk, chunk["next_v"], c.discount, masks)
         return loss, (info, jax.lax.stop_gradient(jnp.min(target_qs, axis=0)))
 
-    n_act = batch_actions(batch)[0].shape[1]
-    micro = auto_micro_batch(c.micro_batch, c.num_critics * train_bytes_per_frame(nets.config.trunk, n_act))
-    k = num_chunks(batch["action"].shape[0], micro)
+    k = critic_chunks(c.micro_batch, c.num_critics, nets, batch)
     chunked = {key: v for key, v in batch.items() if key not in ("next_features", "next_goal")}
     (_, (q_info, target_q)), q_grad = accumulate(critic_chunk, k)(agent.critic, dict(chunked, next_v=next_v))
     q_info, target_q = combine_info(q_info), merge(target_q)

@@ -25,10 +25,9 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from halo_jax.microbatch import accumulate, auto_micro_batch, combine_info, merge, num_chunks
+from halo_jax.microbatch import accumulate, combine_info, merge
 from halo_jax.nn.policy import action_masks, init_twin, twin_q
-from halo_jax.nn.reward_model import train_bytes_per_frame
-from halo_jax.rl.common import Networks, batch_actions, dummy_batch, soft_update
+from halo_jax.rl.common import Networks, batch_actions, critic_chunks, dummy_batch, soft_update
 
 __all__ = ["TD3BCConfig", "TD3BCAgent", "td3bc_critic_loss", "td3bc_actor_loss", "init_td3bc",
            "td3bc_update", "td3bc_update_k", "ACTOR_KEYS"]
@@ -144,9 +143,7 @@ def td3bc_update(agent: TD3BCAgent, batch: dict):
         loss, info = td3bc_critic_loss(critic, nets, chunk, target_q, c.discount, masks)
         return loss, (info, target_q)
 
-    n_act = batch_actions(batch)[0].shape[1]
-    micro = auto_micro_batch(c.micro_batch, c.num_critics * train_bytes_per_frame(nets.config.trunk, n_act))
-    k = num_chunks(batch["action"].shape[0], micro)
+    k = critic_chunks(c.micro_batch, c.num_critics, nets, batch)
     (_, (q_info, target_q)), q_grad = accumulate(critic_chunk, k)(agent.critic, dict(batch, next_action=next_action))
     q_info, target_q = combine_info(q_info), merge(target_q)
     upd, critic_opt = opt_q.update(q_grad, agent.critic_opt, agent.critic)
