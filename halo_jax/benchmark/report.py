@@ -94,7 +94,9 @@ def _trajectory_plots(run: Path, out: Path, scenarios, trials: int, methods, rob
             ax.set_xlabel("")
             ax.set_ylabel("")
             ax.tick_params(labelsize=6)
-        fig.legend(loc="lower center", ncol=len(methods) + 1, fontsize=7)
+        # One legend from the first panel (every panel draws its own start and goal markers).
+        handles, labels = axes[0][0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 5), fontsize=7)
         fig.suptitle(scen)
         path = out / f"trials_{scen}.png"
         _save_fig(fig, path, dpi=80)
@@ -182,7 +184,7 @@ def summary_text(run: Path, table: dict, manifest: dict | None) -> str:
                          f"  Frechet {c.frechet:6.3f} m")
     if manifest:
         total = sum(s.get("wall_s", 0.0) for s in manifest.get("stages", {}).values())
-        lines.append(f"  stage wall times (s): " + ", ".join(f"{k} {v.get('wall_s', 0):.0f}"
+        lines.append("  stage wall times (s): " + ", ".join(f"{k} {v.get('wall_s', 0):.0f}"
                                                            for k, v in manifest.get("stages", {}).items())
                      + f"; total {total:.0f} s")
     lines += [f"  table:        {run}/table.md (and table.csv), ours beside the paper's Table 1",
