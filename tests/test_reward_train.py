@@ -39,8 +39,9 @@ def test_schedule_is_warmup_then_warm_restarts():
 
 
 def test_chunked_step_equals_the_whole_batch_step():
-    """micro_batch chunks: same update as one pass over the batch (dropout off, so both see the
-    same function); with dropout on, each chunk draws its own masks."""
+    """micro_batch chunks: the same update and metrics as one pass over the batch (dropout off,
+    so both compute the same function; per-chunk dropout keys are `accumulate`'s j, tested in
+    test_microbatch.py)."""
     import dataclasses
 
     from halo_jax.reward.dataset import preference_targets
@@ -53,18 +54,15 @@ def test_chunked_step_equals_the_whole_batch_step():
              "targets": targets}
     no_drop = dataclasses.replace(TINY, transformer_dropout=0.0, head_dropout=0.0)
     out = {}
-    for model in (no_drop, TINY):
-        for micro in (0, 2):
-            cfg = dataclasses.replace(SMALL_RUN, model=model, batch_size=8, micro_batch=micro)
-            fns = make_functions(cfg, 8, 0)
-            state = jax.jit(fns.init)(jax.random.key(0), default_hparams(cfg), batch)
-            out[model is TINY, micro] = jax.jit(fns.step)(state, batch, fns.step_key(jax.random.key(1), 0))
-    whole, chunked = out[False, 0], out[False, 2]
-    for x, y in zip(jax.tree.leaves(whole), jax.tree.leaves(chunked)):
+    for micro in (0, 2):
+        cfg = dataclasses.replace(SMALL_RUN, model=no_drop, batch_size=8, micro_batch=micro)
+        fns = make_functions(cfg, 8, 0)
+        assert fns.micro_batch == micro
+        state = jax.jit(fns.init)(jax.random.key(0), default_hparams(cfg), batch)
+        out[micro] = jax.jit(fns.step)(state, batch, fns.step_key(jax.random.key(1), 0))
+    for x, y in zip(jax.tree.leaves(out[0]), jax.tree.leaves(out[2])):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=2e-6)
-    assert float(whole[1]["optim/grad_norm"]) > 0
-    # Dropout on: the chunked step's masks differ from the whole batch's, so its loss does too.
-    assert abs(float(out[True, 0][1]["loss/total"]) - float(out[True, 2][1]["loss/total"])) > 1e-6
+    assert float(out[0][1]["optim/grad_norm"]) > 0
 
 
 def test_host_loop_both_data_paths_equal_the_in_graph_run(tmp_path):

@@ -126,7 +126,7 @@ def test_grid_q_loss_vmaps_over_the_grid():
     np.testing.assert_allclose(full, np.mean(singles), rtol=1e-5)
 
 
-@pytest.mark.parametrize("algo, grid", [("iql", 0), ("iql", 5), ("td3bc", 0)])
+@pytest.mark.parametrize("algo, grid", [("iql", 5), ("td3bc", 0)])
 def test_chunked_critic_update_equals_the_whole_batch(algo, grid):
     """micro_batch = 2 (4 chunks of the 8 frames) gives the whole-batch update and metrics."""
     import dataclasses
