@@ -2,9 +2,9 @@
 
 Why (measured on the 2-core CPU, see docs/reward.md): XLA:CPU allocates one temporary buffer
 per call, sized for every activation of the step, and the kernel page-faults it in again on
-every call. For the reward model's B = 64 step that is 2.2 GB, ~480,000 minor faults and 0.7 s
-of system time in a 2.7 s step. Taking the gradient of 8-frame chunks inside a `lax.scan`
-reuses one chunk's buffers for all of them: 60,000 faults, and the step is ~20% faster. On a
+every call. For the reward model's B = 64 step that is 1.8 GB, ~480,000 minor faults and 0.7 s
+of system time in a 2.7 s step. Taking the gradient of 4-frame chunks inside a `lax.scan`
+reuses one chunk's buffers for all of them: 30,000 faults, and the step is ~20% faster. On a
 GPU the whole batch in one pass is faster, so callers default to one chunk there.
 
 When the loss is a mean over the batch's rows, the mean of the chunks' losses and gradients is
