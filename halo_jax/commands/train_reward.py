@@ -49,8 +49,6 @@ def train_config_from_args(args):
             raise InputError(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
     if not args.lr > 0:
         raise InputError(f"--lr: must be > 0, got {args.lr}")
-    if args.micro_batch is not None and args.micro_batch < 0:
-        raise InputError(f"--micro-batch: must be >= 0 (0 = the whole batch), got {args.micro_batch}")
     model = RewardModelConfig(camera=args.camera)
     shrink = {k: v for k, v in (("d_model", args.d_model), ("num_layers", args.layers),
                                 ("num_heads", args.heads), ("mlp_dim", args.mlp_dim)) if v is not None}

@@ -44,7 +44,7 @@ from halo_jax.errors import InputError
 from halo_jax.io import atomic_write_text, save_figure, write_jsonl
 from halo_jax.losses import LossWeights, halo_loss
 from halo_jax.metrics import kendall_tau, top1_accuracy
-from halo_jax.microbatch import accumulate, auto_micro_batch, merge, num_chunks
+from halo_jax.microbatch import accumulate, auto_micro_batch, combine_info, merge, num_chunks
 from halo_jax.nn.reward_model import RewardModel, RewardModelConfig, train_bytes_per_frame
 from halo_jax.reward.dataset import DatasetConfig, PreferenceDataset
 
@@ -119,6 +119,10 @@ class TrainConfig:
     micro_batch: int | None = None
     prefetch: int = 2
     plot_every: int = 10
+
+    def __post_init__(self):
+        if self.micro_batch is not None and self.micro_batch < 0:
+            raise InputError(f"--micro-batch: must be >= 0 (0 = the whole batch), got {self.micro_batch}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -259,10 +263,7 @@ def make_functions(config: TrainConfig, n_train: int, n_val: int, n_devices: int
                                focal_weight=hp["focal_weight"])
         return loss, (info, rewards)
 
-    try:
-        micro = auto_micro_batch(config.micro_batch, train_bytes_per_frame(config.model, config.data.grid.size))
-    except ValueError as err:
-        raise InputError(str(err)) from None
+    micro = auto_micro_batch(config.micro_batch, train_bytes_per_frame(config.model, config.data.grid.size))
 
     def step(state: TrainState, batch, key):
         """One AdamW step on a batch: (state, batch, key) -> (state, metrics). No-op once stopped.
@@ -275,8 +276,7 @@ def make_functions(config: TrainConfig, n_train: int, n_val: int, n_devices: int
             return loss_fn(params, chunk, key if k == 1 else jax.random.fold_in(key, j), hp)
 
         (_, (info, rewards)), grads = accumulate(chunk_loss, k)(state.params, batch, key, hp)
-        info = jax.tree.map(lambda v: jnp.mean(v, axis=0), info)
-        rewards = merge(rewards)
+        info, rewards = combine_info(info), merge(rewards)
         lr = hp["learning_rate"] * schedule(state.step)
         opt_state = state.opt_state._replace(hyperparams={
             **state.opt_state.hyperparams, "learning_rate": lr, "weight_decay": hp["weight_decay"]})
