@@ -75,6 +75,15 @@ def percentile(times: list[float], q: float) -> float:
     return float(s[k])
 
 
+def compiled_flops(compiled) -> float:
+    """FLOPs of a compiled executable by XLA's cost analysis (NaN when it reports none). It counts
+    a loop body once, so measure loops on their unrolled or one-chunk form."""
+    ca = compiled.cost_analysis()
+    if isinstance(ca, (list, tuple)):
+        ca = ca[0] if ca else {}
+    return float((ca or {}).get("flops", float("nan")))
+
+
 def device_description() -> str:
     import os
 

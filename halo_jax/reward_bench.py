@@ -5,14 +5,7 @@ FLOP counts come from XLA: `jax.jit(f).lower(...).compile().cost_analysis()['flo
 
 from __future__ import annotations
 
-from halo_jax.bench import median, percentile, time_calls, workload
-
-
-def _flops(compiled) -> float:
-    ca = compiled.cost_analysis()
-    if isinstance(ca, (list, tuple)):
-        ca = ca[0] if ca else {}
-    return float((ca or {}).get("flops", float("nan")))
+from halo_jax.bench import compiled_flops, median, percentile, time_calls, workload
 
 
 def _batch(b: int, seed: int = 0):
@@ -47,7 +40,7 @@ def bench_train_step() -> dict:
     step = jax.jit(fns.step)
     # XLA's cost analysis counts a loop body once, so the FLOPs come from the one-chunk step.
     whole = make_functions(dataclasses.replace(cfg, micro_batch=0), 64, 0)
-    flops = _flops(jax.jit(whole.step).lower(state, batch, key).compile())
+    flops = compiled_flops(jax.jit(whole.step).lower(state, batch, key).compile())
     times = time_calls(lambda s: step(s, batch, key)[1], state, warmup=1, repeats=3)
     t = median(times)
     return {"value": 64 / t, "unit": "frames/s", "shapes": {"features": [64, 256, 384], "actions": [64, 25, 2]},
@@ -70,7 +63,7 @@ def bench_infer() -> dict:
     def score(params, f, a):
         return model.apply(params, f, a, train=False)
 
-    flops = _flops(score.lower(params, batch["features"], batch["actions"]).compile())
+    flops = compiled_flops(score.lower(params, batch["features"], batch["actions"]).compile())
     times = time_calls(score, params, batch["features"], batch["actions"], warmup=3, repeats=30)
     p50 = percentile(times, 50)
     return {"value": p50 * 1e3, "unit": "ms p50", "shapes": {"features": [1, 256, 384], "actions": [1, 25, 2]},
@@ -83,10 +76,11 @@ def bench_sweep() -> dict:
     import time
 
     import jax
+    import jax.numpy as jnp
 
     from halo_jax.nn.reward_model import RewardModelConfig
     from halo_jax.reward.sweep import stack_runs, sweep_grid
-    from halo_jax.reward.train import TrainConfig, make_train
+    from halo_jax.reward.train import TrainConfig, default_hparams, make_train
 
     model = RewardModelConfig(d_model=64, num_heads=2, num_layers=1, mlp_dim=128, head_hidden=(64, 64))
     cfg = TrainConfig(model=model, batch_size=16, epochs=1, warmup_epochs=0, eval_batch_size=16)
@@ -96,7 +90,16 @@ def bench_sweep() -> dict:
     keys, hp = stack_runs(cfg, runs)
     vm = jax.jit(jax.vmap(train))
     one = jax.jit(train)
-    vflops = _flops(vm.lower(keys, hp).compile())
+    # XLA's cost analysis counts each loop body once, so count one step and one validation chunk
+    # and multiply by how often a run takes them.
+    fns = train.functions
+    b0 = jax.tree.map(lambda x: x[:fns.batch_size], data["train"])
+    state = jax.eval_shape(fns.init, keys[0], default_hparams(cfg), b0)
+    step_flops = compiled_flops(jax.jit(fns.step).lower(state, b0, fns.step_key(keys[0], 0)).compile())
+    v0 = jax.tree.map(lambda x: x[:fns.eval_batch_size], data["val"])
+    eval_flops = compiled_flops(jax.jit(fns.eval_sums).lower(state.params, state.hparams, v0,
+                                                              jnp.ones(fns.eval_batch_size, bool)).compile())
+    vflops = len(runs) * cfg.epochs * (fns.steps_per_epoch * step_flops + fns.n_eval_chunks * eval_flops)
     jax.block_until_ready(vm(keys, hp))
     jax.block_until_ready(one(keys[0], jax.tree.map(lambda x: x[0], hp)))
     t0 = time.perf_counter()
@@ -108,4 +111,4 @@ def bench_sweep() -> dict:
     t_seq = time.perf_counter() - t0
     return {"value": t_seq / t_vmap, "unit": "x speedup", "shapes": {"configs": len(runs), "steps": 50, "batch": 16,
             "model": "d_model 64, 1 layer, 2 heads"}, "vmapped_s": t_vmap, "sequential_s": t_seq,
-            "gflop": vflops / 1e9, "gflop_s_vmapped": vflops / t_vmap / 1e9}
+            "gflop": vflops / 1e9, "gflop_s_vmapped": vflops / t_vmap / 1e9, "gflop_s_sequential": vflops / t_seq / 1e9}

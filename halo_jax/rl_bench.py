@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from halo_jax.bench import median, time_calls, workload
+from halo_jax.bench import compiled_flops, median, time_calls, workload
 
 
 def _iql_rate(grid: int) -> dict:
@@ -28,9 +28,7 @@ def _iql_rate(grid: int) -> dict:
     step = jax.jit(iql_update, donate_argnums=0)
     # XLA's cost analysis counts a loop body once, so the FLOPs come from the one-chunk update.
     whole = agent.replace(config=dataclasses.replace(agent.config, micro_batch=0))
-    ca = jax.jit(iql_update).lower(whole, b).compile().cost_analysis()
-    ca = (ca[0] if ca else {}) if isinstance(ca, (list, tuple)) else (ca or {})
-    flops = float(ca.get("flops", float("nan")))
+    flops = compiled_flops(jax.jit(iql_update).lower(whole, b).compile())
     state = {"agent": agent}
 
     def call(batch):
