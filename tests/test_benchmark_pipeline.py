@@ -70,15 +70,23 @@ def test_polar_goal_hand_values():
 
 
 def test_trial_worlds_are_seeded_and_randomised():
-    ev = get_preset("tiny").eval
+    import dataclasses
+
+    from halo_jax.sim.world import make_world
+
+    ev = dataclasses.replace(get_preset("tiny").eval, trials=4, world_seeds=(0, 3))
     a = E.trial_worlds("eval_lowlight", ev)
     b = E.trial_worlds("eval_lowlight", ev)
     np.testing.assert_array_equal(np.asarray(a.start), np.asarray(b.start))
     np.testing.assert_array_equal(np.asarray(a.ped_pos), np.asarray(b.ped_pos))
-    # Same layout, different start and pedestrians per trial.
-    np.testing.assert_array_equal(np.asarray(a.box_center[0]), np.asarray(a.box_center[1]))
-    assert not np.allclose(np.asarray(a.start[0]), np.asarray(a.start[1]))
-    assert not np.allclose(np.asarray(a.ped_pos[0]), np.asarray(a.ped_pos[1]))
+    # Trials cycle over the layouts: 0 and 2 in layout 0, 1 and 3 in layout 3 ...
+    for i, ws in enumerate((0, 3, 0, 3)):
+        np.testing.assert_array_equal(np.asarray(a.box_center[i]),
+                                      np.asarray(make_world("eval_lowlight", ws).box_center))
+    assert not np.array_equal(np.asarray(a.box_center[0]), np.asarray(a.box_center[1]))
+    # ... and within one layout each trial draws its own start and pedestrians.
+    assert not np.allclose(np.asarray(a.start[0]), np.asarray(a.start[2]))
+    assert not np.allclose(np.asarray(a.ped_pos[0]), np.asarray(a.ped_pos[2]))
 
 
 def test_trial_metrics_against_hand_values():

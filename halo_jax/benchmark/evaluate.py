@@ -1,9 +1,10 @@
 """The closed-loop evaluation of the paper's Table 1 in the shipped simulator.
 
 Scenarios: the simulator's three evaluation families (outdoor crosswalk, low-light pavement,
-glass hallway), never driven in training. Each scenario has one fixed layout (`world_seed`);
-each of its trials randomises the start pose and the pedestrians (`trial_worlds`), and every
-method runs in the very same trial worlds. The expert (privileged planner) drives each trial
+glass hallway), never driven in training. Each scenario is laid out several times
+(`EvalConfig.world_seeds`); its trials cycle over those layouts and each trial also randomises
+the start pose and the pedestrians (`trial_worlds`). Every method runs in the very same trial
+worlds. The expert (privileged planner) drives each trial
 too: its trajectory is the reference of the trial's normalised length and Frechet distance.
 
 Methods (keys of `halo_jax.benchmark.table`):
@@ -46,17 +47,18 @@ __all__ = ["trial_worlds", "evaluation_worlds", "sim_config", "make_policy", "ru
 def trial_worlds(scenario: str, config, *, robot: RobotConfig = RobotConfig.jackal()):
     """The `config.trials` trial worlds of one scenario, stacked (leading axis = trials).
 
-    The layout is `make_world(scenario, config.world_seed)`; trial i draws (seeded NumPy, host)
-    a start-pose jitter and a jitter of every pedestrian's start position and preferred speed. A
+    Trial i is laid out as `make_world(scenario, config.world_seeds[i % len(config.world_seeds)])`
+    and draws (seeded NumPy, host) a start-pose jitter and a jitter of every pedestrian's start position and preferred speed. A
     start that would collide is jittered less (down to none); pedestrians placed within 2 m of
     the start are moved 3 m on along their way.
     """
     from halo_jax.sim.dynamics import in_collision
     from halo_jax.sim.world import EVAL_SCENARIOS, FAMILIES, make_world, stack_worlds
 
-    base = make_world(scenario, config.world_seed)
+    layouts = {ws: make_world(scenario, int(ws)) for ws in config.world_seeds}
     out = []
     for i in range(config.trials):
+        base = layouts[config.world_seeds[i % len(config.world_seeds)]]
         rng = np.random.default_rng([int(config.seed), FAMILIES.index(scenario), i])
         start0 = np.asarray(base.start, np.float64)
         start = start0

@@ -550,7 +550,7 @@ def run_benchmark(preset, out_dir, *, weights: str | None = None, progress: bool
                     "seeds": {"master": preset.seed, "drives": preset.drives.seed,
                               "reward_split": preset.reward.data.seed, "transitions": preset.transitions.seed,
                               "iql": list(preset.iql.seeds), "td3bc": list(preset.td3bc.seeds),
-                              "eval_worlds": preset.eval.world_seed, "eval_trials": preset.eval.seed},
+                              "eval_worlds": list(preset.eval.world_seeds), "eval_trials": preset.eval.seed},
                     "versions": _versions(),
                     "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                                 "devices": [str(d) for d in jax.devices()]},

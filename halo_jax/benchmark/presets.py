@@ -80,8 +80,9 @@ class EvalConfig:
     Attributes:
       scenarios: evaluation world families, in Table 1's order (never seen in training).
       trials: trials per (method, scenario) (paper: 10).
-      world_seed: seed of each scenario's layout (ours: 0; the layout is fixed per scenario, as
-        a real test site is).
+      world_seeds: seeds of each scenario's layouts (ours: five). Trial i of a scenario is
+        driven in layout `world_seeds[i % len(world_seeds)]`, so the trials of a cell span
+        several layouts of the same scenario and a result cannot hinge on one lucky layout.
       seed: seed of the per-trial randomisation (start pose, pedestrians) and sensor noise.
       dt: control and simulation step (s; ours: 0.2, the appendix's 5 Hz).
       time_limit_s: a trial fails if the goal is not reached by then (s; ours).
@@ -95,7 +96,7 @@ class EvalConfig:
 
     scenarios: tuple[str, ...] = ("eval_crosswalk", "eval_lowlight", "eval_glass_hallway")
     trials: int = 10
-    world_seed: int = 0
+    world_seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
     seed: int = 7
     dt: float = 0.2
     time_limit_s: float = 50.0
@@ -105,6 +106,12 @@ class EvalConfig:
     ped_speed_jitter: float = 0.25
     goal_radius_m: float = 0.5
     methods: tuple[str, ...] = METHODS
+
+    def __post_init__(self):
+        if not self.world_seeds:
+            raise InputError("eval.world_seeds: at least one layout is needed")
+        if self.trials < 1:
+            raise InputError(f"eval.trials: must be >= 1, got {self.trials}")
 
     @property
     def max_steps(self) -> int:
