@@ -112,7 +112,23 @@ def test_summarise_makes_table_cells():
     cells = E.summarise(metrics, ("eval_crosswalk", "eval_lowlight"), 2, SCENARIOS)
     assert cells["scenario1"]["dwa"].success == 50.0 and cells["scenario2"]["dwa"].success == 100.0
     assert cells["scenario1"]["dwa"].norm_length == 0.75 and cells["scenario2"]["dwa"].frechet == 3.0
-    assert cells["scenario1"]["dwa"].trials == 2
+    assert cells["scenario1"]["dwa"].trials == 2 and cells["scenario1"]["dwa"].seeds == 1
+    # One seed: the success interval is Wilson's (1 of 2: [9.5, 90.5] %).
+    lo, hi = cells["scenario1"]["dwa"].success_ci
+    assert (round(lo, 1), round(hi, 1)) == (9.5, 90.5)
+
+
+def test_summarise_over_seeds():
+    # Two seeds x (2 scenarios x 2 trials): the cell pools both seeds and keeps each seed's figures.
+    succ = np.array([[1, 1, 0, 0], [0, 1, 1, 1]], bool)
+    nl = np.array([[1.0, 2.0, 0.5, 0.5], [3.0, 2.0, 1.0, 1.0]])
+    metrics = {"halo_iql": {"success": succ, "norm_length": nl, "frechet": nl * 2}}
+    c = E.summarise(metrics, ("eval_crosswalk", "eval_lowlight"), 2, SCENARIOS)["scenario1"]["halo_iql"]
+    assert (c.seeds, c.trials) == (2, 2)
+    assert c.success == 75.0 and c.norm_length == 2.0 and c.frechet == 4.0
+    assert [tuple(p) for p in c.per_seed] == [(100.0, 1.5, 3.0), (50.0, 2.5, 5.0)]
+    assert 0.0 <= c.success_ci[0] <= 75.0 <= c.success_ci[1] <= 100.0
+    assert c.norm_length_ci[0] <= 2.0 <= c.norm_length_ci[1]
 
 
 # ----------------------------------------------------------------------------- the whole tiny pipeline

@@ -1,7 +1,9 @@
 import csv
 import io
 
-from halo_jax.benchmark.table import PAPER_TABLE1, MethodResult, to_csv, to_markdown
+import numpy as np
+
+from halo_jax.benchmark.table import PAPER_TABLE1, MethodResult, cell_from_trials, to_csv, to_markdown
 
 
 def test_paper_numbers_verbatim():
@@ -18,11 +20,34 @@ def test_markdown_and_csv_layout():
     md = to_markdown(ours)
     lines = [l for l in md.splitlines() if l.startswith("|")]
     assert len(lines) == 2 + 20  # header, rule, every paper row
-    assert "| Scenario 1 (outdoor crosswalk, pedestrians) | DWA (†) | 70 | 80 | 1.100 | 1.043 | 0.900 | 1.677 | 10 |" in md
+    assert "| Scenario 1 (outdoor crosswalk, pedestrians) | DWA (†) | 70 | 80 | 1.100 | 1.043 | 0.900 | 1.677 | 1 x 10 |" in md
     assert "| HER + IQL (†) | not run | 50 |" in md
     table = list(csv.DictReader(io.StringIO(to_csv(ours))))
-    assert len(table) == 20
+    assert len(table) == 20  # no per-seed figures given: the `all` row alone
     row = next(r for r in table if r["scenario"] == "scenario1" and r["method"] == "halo_iql")
     assert float(row["success_pct"]) == 90.0 and float(row["paper_frechet_m"]) == 1.140
     vanp = next(r for r in table if r["method"] == "vanp")
     assert vanp["success_pct"] == "" and vanp["paper_success_pct"] == "60"
+
+
+def test_cells_with_intervals_and_every_seed_in_the_csv():
+    # 3 seeds x 10 trials: seed 0 succeeds 10 / 10, seed 1 5 / 10, seed 2 0 / 10.
+    succ = np.zeros((3, 10), bool)
+    succ[0] = True
+    succ[1, :5] = True
+    nl = np.tile(np.linspace(0.5, 1.5, 10), (3, 1))
+    cell = cell_from_trials(succ, nl, 2 * nl)
+    assert (cell.seeds, cell.trials, cell.success) == (3, 10, 50.0)
+    lo, hi = cell.success_ci
+    assert lo < 50.0 < hi and hi - lo > 40.0  # the seeds disagree: a wide interval
+    md = to_markdown({"scenario1": {"halo_iql": cell}})
+    row = next(l for l in md.splitlines() if "HALO + IQL" in l)
+    assert f"| 50 [{lo:.0f}, {hi:.0f}] | 80 |" in row and row.endswith("| 3 x 10 |")
+    table = list(csv.DictReader(io.StringIO(to_csv({"scenario1": {"halo_iql": cell}}))))
+    mine = [r for r in table if r["method"] == "halo_iql" and r["scenario"] == "scenario1"]
+    assert [r["seed"] for r in mine] == ["0", "1", "2", "all"]
+    assert [float(r["success_pct"]) for r in mine] == [100.0, 50.0, 0.0, 50.0]
+    assert float(mine[-1]["success_low"]) == lo and mine[-1]["trials"] == "30"
+    # One seed: Wilson's interval (7 of 10: [39.7, 89.2] %).
+    one = cell_from_trials(np.arange(10) < 7, np.ones(10), np.ones(10))
+    assert [round(x, 1) for x in one.success_ci] == [39.7, 89.2]

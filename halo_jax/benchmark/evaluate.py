@@ -30,7 +30,6 @@ normalised trajectory length L / L_expert and discrete Frechet distance to the e
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Callable
 
 import jax
@@ -223,8 +222,12 @@ class EvalResult:
 
 
 def summarise(metrics: dict, scenarios, trials: int, table_keys) -> dict:
-    """{table scenario key: {method: MethodResult}} from per-trial metrics (scenario-major rows)."""
-    from halo_jax.benchmark.table import MethodResult
+    """{table scenario key: {method: MethodResult}} from per-trial metrics.
+
+    Each metric array is (seeds, scenarios * trials) or, for one seed, (scenarios * trials,),
+    scenario-major along the last axis.
+    """
+    from halo_jax.benchmark.table import cell_from_trials
 
     out: dict = {}
     for s, key in enumerate(table_keys[: len(scenarios)]):
@@ -233,10 +236,7 @@ def summarise(metrics: dict, scenarios, trials: int, table_keys) -> dict:
         for method, m in metrics.items():
             if method == "expert":
                 continue
-            nl = np.asarray(m["norm_length"])[sl]
-            fr = np.asarray(m["frechet"])[sl]
-            cells[method] = MethodResult(success=float(100.0 * np.mean(np.asarray(m["success"])[sl])),
-                                         norm_length=float(np.mean(nl)) if np.all(np.isfinite(nl)) else math.nan,
-                                         frechet=float(np.mean(fr)), trials=int(trials))
+            cells[method] = cell_from_trials(*(np.atleast_2d(np.asarray(m[k]))[:, sl]
+                                               for k in ("success", "norm_length", "frechet")))
         out[key] = cells
     return out

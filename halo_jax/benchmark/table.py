@@ -52,19 +52,54 @@ PAPER_TABLE1 = {
 
 @dataclass(frozen=True)
 class MethodResult:
-    """One (scenario, method) cell of our table.
+    """One (scenario, method) cell of our table, over every training seed and trial.
 
     Attributes:
-      success: success rate in percent (goal reached without collision within the time limit).
-      norm_length: mean normalised trajectory length L_actual / L_expert over trials.
+      success: success rate in percent (goal reached without collision within the time limit),
+        over all seeds and trials.
+      norm_length: mean normalised trajectory length L_actual / L_expert over seeds and trials.
       frechet: mean discrete Frechet distance to the expert trajectory of the same trial (m).
-      trials: number of trials.
+      trials: trials per seed.
+      seeds: training seeds (each seed's policies drove the same trials).
+      success_ci, norm_length_ci, frechet_ci: 95 % intervals (low, high) of the three means
+        (`halo_jax.benchmark.intervals`: Wilson for one seed's success, else a bootstrap over
+        seeds then trials); None where not computed.
+      per_seed: each seed's (success %, norm. length, Frechet m), in seed order.
     """
 
     success: float
     norm_length: float
     frechet: float
     trials: int
+    seeds: int = 1
+    success_ci: tuple | None = None
+    norm_length_ci: tuple | None = None
+    frechet_ci: tuple | None = None
+    per_seed: tuple = ()
+
+
+def cell_from_trials(success, norm_length, frechet, *, seed: int = 0) -> MethodResult:
+    """A table cell from per-trial arrays of shape (seeds, trials) (or (trials,) for one seed)."""
+    import numpy as np
+
+    from halo_jax.benchmark.intervals import mean_interval, success_interval
+
+    su = np.atleast_2d(np.asarray(success, bool))
+    nl = np.atleast_2d(np.asarray(norm_length, np.float64))
+    fr = np.atleast_2d(np.asarray(frechet, np.float64))
+    if not su.shape == nl.shape == fr.shape:
+        raise ValueError(f"per-trial arrays disagree in shape: {su.shape}, {nl.shape}, {fr.shape}")
+    s_iv = success_interval(su, seed=seed).scaled(100.0)
+    n_iv = mean_interval(nl, seed=seed + 1)
+    f_iv = mean_interval(fr, seed=seed + 2)
+
+    def mean(x):
+        return float(np.mean(x)) if np.all(np.isfinite(x)) else math.nan
+
+    per_seed = tuple((float(100.0 * su[i].mean()), mean(nl[i]), mean(fr[i])) for i in range(su.shape[0]))
+    return MethodResult(success=s_iv.mean, norm_length=n_iv.mean, frechet=f_iv.mean, trials=int(su.shape[1]),
+                        seeds=int(su.shape[0]), success_ci=(s_iv.low, s_iv.high),
+                        norm_length_ci=(n_iv.low, n_iv.high), frechet_ci=(f_iv.low, f_iv.high), per_seed=per_seed)
 
 
 def _fmt(x, digits=3) -> str:
@@ -73,8 +108,15 @@ def _fmt(x, digits=3) -> str:
     return f"{x:.{digits}f}"
 
 
+def _fmt_ci(x, ci, digits=3) -> str:
+    """`mean [low, high]`, or the mean alone when no interval is known."""
+    if ci is None or x is None or (isinstance(x, float) and math.isnan(x)):
+        return _fmt(x, digits)
+    return f"{_fmt(x, digits)} [{_fmt(ci[0], digits)}, {_fmt(ci[1], digits)}]"
+
+
 def rows(results: dict[str, dict[str, MethodResult]]):
-    """Flatten to table rows: (scenario, method, ours (s, l, f, n) or None, paper (s, l, f) or None)."""
+    """Flatten to table rows: (scenario, method, ours (MethodResult) or None, paper (s, l, f) or None)."""
     out = []
     for scenario in SCENARIOS:
         for method in METHODS:
@@ -87,32 +129,45 @@ def rows(results: dict[str, dict[str, MethodResult]]):
 
 
 def to_markdown(results: dict[str, dict[str, MethodResult]]) -> str:
-    """Markdown table: ours and the paper's numbers side by side, in Table 1's layout."""
+    """Markdown table: ours (mean [95 % interval]) and the paper's numbers side by side, Table 1's layout."""
     head = ("| Scenario | Method | Success (%) ↑ ours | paper | Norm. length ↓ ours | paper "
-            "| Fréchet (m) ↓ ours | paper | trials |")
+            "| Fréchet (m) ↓ ours | paper | seeds x trials |")
     lines = [head, "|" + "---|" * 9]
     last = None
     for scenario, method, ours, paper in rows(results):
         name = SCENARIO_TITLES[scenario] if scenario != last else ""
         last = scenario
-        o = (_fmt(ours.success, 0), _fmt(ours.norm_length), _fmt(ours.frechet), str(ours.trials)) if ours \
+        o = (_fmt_ci(ours.success, ours.success_ci, 0), _fmt_ci(ours.norm_length, ours.norm_length_ci),
+             _fmt_ci(ours.frechet, ours.frechet_ci), f"{ours.seeds} x {ours.trials}") if ours \
             else ("not run", "–", "–", "–")
         p = (_fmt(float(paper[0]), 0), _fmt(paper[1]), _fmt(paper[2])) if paper else ("–", "–", "–")
         lines.append(f"| {name} | {METHOD_TITLES[method]} | {o[0]} | {p[0]} | {o[1]} | {p[1]} | {o[2]} | {p[2]} | {o[3]} |")
     lines.append("")
-    lines.append("(†) uses LiDAR. Paper: real Clearpath Husky, 10 trials per cell; ours: the shipped simulator. "
-                 "VANP is not reimplemented.")
+    lines.append("(†) uses LiDAR. Ours: mean [95 % interval] over training seeds and trials (Wilson for one seed's "
+                 "success rate, else a bootstrap over seeds, then trials); the shipped simulator. Paper: a real "
+                 "Clearpath Husky, 10 trials per cell, no intervals. VANP is not reimplemented.")
     return "\n".join(lines) + "\n"
 
 
+CSV_FIELDS = ["scenario", "method", "seed", "success_pct", "success_low", "success_high", "norm_length",
+              "norm_length_low", "norm_length_high", "frechet_m", "frechet_low", "frechet_high", "trials",
+              "paper_success_pct", "paper_norm_length", "paper_frechet_m"]
+
+
 def to_csv(results: dict[str, dict[str, MethodResult]]) -> str:
-    """CSV with one row per (scenario, method): ours and the paper's numbers."""
+    """CSV: per (scenario, method) one row per training seed, then an `all` row with the intervals."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["scenario", "method", "success_pct", "norm_length", "frechet_m", "trials",
-                "paper_success_pct", "paper_norm_length", "paper_frechet_m"])
+    w.writerow(CSV_FIELDS)
     for scenario, method, ours, paper in rows(results):
-        o = [ours.success, ours.norm_length, ours.frechet, ours.trials] if ours else ["", "", "", ""]
         p = list(paper) if paper else ["", "", ""]
-        w.writerow([scenario, method, *o, *p])
+        if ours is None:
+            w.writerow([scenario, method, "all", *[""] * 10, *p])
+            continue
+        for i, (su, nl, fr) in enumerate(ours.per_seed):
+            w.writerow([scenario, method, i, su, "", "", nl, "", "", fr, "", "", ours.trials, *p])
+        ci = [ours.success_ci, ours.norm_length_ci, ours.frechet_ci]
+        lo_hi = [("", "") if c is None else (c[0], c[1]) for c in ci]
+        w.writerow([scenario, method, "all", ours.success, *lo_hi[0], ours.norm_length, *lo_hi[1], ours.frechet,
+                    *lo_hi[2], ours.seeds * ours.trials, *p])
     return buf.getvalue()
