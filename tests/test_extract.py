@@ -278,7 +278,7 @@ def test_extract_bags_rejects_duplicate_names(bags, tmp_path):
 
 
 def test_extract_bench_smoke():
-    from halo_jax.extract_bench import bench_extract
+    from halo_jax.bench.extract import bench_extract
 
     r = bench_extract(seconds=1.0, repeats=1)
     assert r["unit"] == "MB/s" and r["value"] > 0 and r["shapes"]["cloud_points"] == 28800

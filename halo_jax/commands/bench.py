@@ -1,4 +1,7 @@
-"""`halo-jax bench WORKLOAD [--json]`."""
+"""`halo-jax bench WORKLOAD [--json]`: micro-benchmarks (one kernel or step timed, JSON out).
+
+Not `halo-jax benchmark`, which runs the whole pipeline and evaluates closed loop (Table 1).
+"""
 
 from __future__ import annotations
 
@@ -6,9 +9,12 @@ import json
 
 
 def register(sub) -> None:
-    p = sub.add_parser("bench", help="time a workload (warm-up, then the median of repeated calls)",
-                       description="Time a workload and print one JSON object "
-                                   "{workload, value, unit, shapes, device, jax_version}.")
+    p = sub.add_parser("bench", help="micro-benchmark: time one kernel or step, print JSON "
+                                     "(not the Table 1 run: that is `benchmark`)",
+                       description="Micro-benchmark: time one workload (a kernel or a training step; warm-up, "
+                                   "then the median of repeated calls) and print one JSON object "
+                                   "{workload, value, unit, shapes, device, jax_version}. For the whole "
+                                   "pipeline evaluated closed loop (the paper's Table 1) use `halo-jax benchmark`.")
     p.add_argument("workload", nargs="?", help="workload name (omit with --list)")
     p.add_argument("--json", action="store_true", help="print only the JSON object (default prints it too)")
     p.add_argument("--list", action="store_true", help="list the workloads and exit")

@@ -7,8 +7,9 @@ PRESET_NAMES = ("demo", "paper", "tiny")  # kept here so registering does not im
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "benchmark", help="simulate drives, learn the HALO reward and policies, evaluate closed loop (Table 1)",
-        description="Run the whole pipeline on simulated SCAND-style data: drives recorded as ROS 1 bags -> "
+        "benchmark", help="Table 1: simulate drives, learn the HALO reward and policies, evaluate closed loop "
+                          "(not the micro-benchmarks: those are `bench`)",
+        description="Table 1 benchmark (for timing one kernel or step use `halo-jax bench`). Run the whole pipeline on simulated SCAND-style data: drives recorded as ROS 1 bags -> "
                     "extract -> oracle answers -> features -> reward model -> relabel -> IQL / TD3-BC on the "
                     "HALO and the hand-engineered rewards -> closed-loop evaluation in three unseen scenarios. "
                     "Writes table.md / table.csv beside the paper's Table 1, plots, heat-maps, curves, bundles "

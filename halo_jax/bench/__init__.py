@@ -1,26 +1,20 @@
-"""Benchmark workloads for `halo-jax bench`.
+"""Micro-benchmarks for `halo-jax bench` (one kernel or step timed; not the simulator's Table 1,
+which is `halo_jax.benchmark` and `halo-jax benchmark`).
 
-A workload is a function returning {"value", "unit", "shapes", ...}; it is registered with
-`@workload(name)` in any module listed in `WORKLOAD_MODULES`. Timings use `time_calls`:
-warm-up, then the median of repeated calls, each ended by `block_until_ready`.
+A workload is a function returning {"value", "unit", "shapes", ...}, registered with
+`@workload(name)`. Every module of this package registers its own workloads when imported, and
+`workloads()` imports them all by walking the package, so a new module needs no list to be
+edited. Timings use `time_calls`: warm-up, then the median of repeated calls, each ended by
+`block_until_ready`.
 """
 
 from __future__ import annotations
 
 import importlib
+import pkgutil
 import statistics
 import time
 from typing import Callable
-
-WORKLOAD_MODULES = [
-    "halo_jax.geometry_bench",
-    "halo_jax.encoder_bench",
-    "halo_jax.rl_bench",
-    "halo_jax.extract_bench",
-    "halo_jax.sim_bench",
-    "halo_jax.planning_bench",
-    "halo_jax.reward_bench",
-]
 
 _WORKLOADS: dict[str, Callable[[], dict]] = {}
 
@@ -29,14 +23,22 @@ def workload(name: str):
     """Register a benchmark workload under `name`."""
 
     def deco(fn):
+        if name in _WORKLOADS and _WORKLOADS[name] is not fn:
+            raise ValueError(f"two workloads named {name!r}")
         _WORKLOADS[name] = fn
         return fn
 
     return deco
 
 
+def workload_modules() -> list[str]:
+    """The modules of this package (each registers its workloads on import), sorted."""
+    return sorted(f"{__name__}.{m.name}" for m in pkgutil.iter_modules(__path__) if not m.name.startswith("_"))
+
+
 def workloads() -> dict[str, Callable[[], dict]]:
-    for mod in WORKLOAD_MODULES:
+    """Every registered workload by name (imports the package's modules on first call)."""
+    for mod in workload_modules():
         importlib.import_module(mod)
     return dict(_WORKLOADS)
 
