@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,6 +21,8 @@ __all__ = [
     "ground_homography",
     "rollout_unicycle",
     "rollout_from_pose",
+    "project_ground",
+    "project_trajectories",
     "trajectory_mask",
     "trajectory_masks",
     "cell_ground_points",
@@ -159,6 +163,45 @@ def rollout_from_pose(pose, action, horizon_s: float, dt: float) -> jnp.ndarray:
     c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
     fwd, side = local[:, 0], local[:, 1]
     return jnp.stack([pose[0] + c * fwd - s * side, pose[1] + s * fwd + c * side, pose[2] + local[:, 2]], -1)
+
+
+def project_ground(points, camera: CameraConfig):
+    """Pixels of ground points seen by `camera` (the one ground-to-pixel projection of the package).
+
+    Args:
+      points: (..., 2) float32 ground (x forward, y left, m) in the robot frame.
+      camera: the camera (static).
+    Returns:
+      uv: (..., 2) float32 pixels (u right, v down); meaningless where depth <= 0.
+      depth: (..., ) float32 camera depth Zc (m) along the optical axis; <= 0 behind the camera.
+        Callers choose their own threshold (drawing drops points closer than a few cm).
+    """
+    chex.assert_type(points, float)
+    chex.assert_axis_dimension(points, -1, 2)
+    ground = jnp.concatenate([points, jnp.ones_like(points[..., :1])], axis=-1)
+    # The third row of K @ [R|t] is the camera-frame depth, since K's third row is (0, 0, 1).
+    uvw = ground @ ground_homography(camera).T
+    depth = uvw[..., 2]
+    safe = jnp.where(jnp.abs(depth) > 1e-9, depth, 1.0)
+    return uvw[..., :2] / safe[..., None], depth
+
+
+def project_trajectories(actions, camera: CameraConfig, *, horizon_s: float = 3.0, dt: float = 0.1):
+    """Pixels of the arcs swept by holding each of `actions` from the robot's origin.
+
+    Args:
+      actions: (A, 2) float32 (v m/s, omega rad/s).
+      camera: the camera (static).
+      horizon_s, dt: the rollout (s, static; default 3.0 s: the paper's 3-second trajectories,
+        0.1 s: ours).
+    Returns:
+      uv: (A, T+1, 2) float32 pixels; depth: (A, T+1) float32 camera depth (m), as `project_ground`.
+    """
+    chex.assert_rank(actions, 2)
+    chex.assert_axis_dimension(actions, -1, 2)
+    chex.assert_type(actions, float)
+    poses = jax.vmap(lambda a: rollout_unicycle(a, horizon_s, dt))(actions)
+    return project_ground(poses[..., :2], camera)
 
 
 @functools.lru_cache(maxsize=64)

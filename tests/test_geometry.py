@@ -1,3 +1,4 @@
+import dataclasses
 import math
 from pathlib import Path
 
@@ -12,6 +13,8 @@ from halo_jax.geometry import (
     CameraConfig,
     cell_ground_points,
     ground_homography,
+    project_ground,
+    project_trajectories,
     rollout_from_pose,
     rollout_unicycle,
     trajectory_mask,
@@ -227,3 +230,45 @@ def test_rollout_from_pose_moves_the_local_arc():
                          0.7 + local[:, 2]], 1)
     assert out.shape == (4, 3)
     np.testing.assert_allclose(out, expected, atol=1e-4)
+
+
+def test_project_ground_hand_computed_pinhole():
+    # Level camera 1 m up, f = 100 px, principal point (50, 40): the ground point 2 m ahead and
+    # 0.5 m left lies at Xc = -0.5 (right is -y), Yc = 1 (down), Zc = 2, so
+    # u = 50 + 100 * (-0.5 / 2) = 25 and v = 40 + 100 * (1 / 2) = 90.
+    cam = CameraConfig(100.0, 100.0, 50.0, 40.0, 100, 80, 1.0, 0.0)
+    uv, depth = project_ground(jnp.array([[2.0, 0.5], [4.0, 0.0]]), cam)
+    np.testing.assert_allclose(np.asarray(uv), [[25.0, 90.0], [50.0, 65.0]], atol=1e-4)
+    np.testing.assert_allclose(np.asarray(depth), [2.0, 4.0], atol=1e-6)
+    # Pitched down by atan(1 / 2): the point 2 m ahead is on the optical axis, at the principal
+    # point, at depth sqrt(1 + 4); a camera 0.5 m forward of the origin sees it 0.5 m closer.
+    pitched = dataclasses.replace(cam, pitch_rad=math.atan2(1.0, 2.0))
+    uv, depth = project_ground(jnp.array([2.0, 0.0]), pitched)
+    np.testing.assert_allclose(np.asarray(uv), [50.0, 40.0], atol=1e-4)
+    np.testing.assert_allclose(float(depth), math.sqrt(5.0), rtol=1e-6)
+    forward = dataclasses.replace(cam, x_m=0.5)
+    _, depth = project_ground(jnp.array([2.0, 0.0]), forward)
+    np.testing.assert_allclose(float(depth), 1.5, rtol=1e-6)
+    # Behind the camera the depth is negative (callers drop those points).
+    _, depth = project_ground(jnp.array([-1.0, 0.0]), cam)
+    assert float(depth) < 0
+
+
+def test_project_trajectories_is_the_arc_projected():
+    cam = CameraConfig(100.0, 100.0, 50.0, 40.0, 100, 80, 1.0, 0.0)
+    actions = jnp.array([[1.0, 0.0], [0.5, 0.4]])
+    uv, depth = project_trajectories(actions, cam, horizon_s=2.0, dt=0.5)
+    assert uv.shape == (2, 5, 2) and depth.shape == (2, 5)
+    # Straight ahead at 1 m/s: at t = 2 s the point (2, 0) is at (50, 90), depth 2.
+    np.testing.assert_allclose(np.asarray(uv[0, -1]), [50.0, 90.0], atol=1e-4)
+    np.testing.assert_allclose(np.asarray(depth[0]), [0.0, 0.5, 1.0, 1.5, 2.0], atol=1e-6)
+    poses = rollout_unicycle(actions[1], 2.0, 0.5)
+    uv1, _ = project_ground(poses[:, :2], cam)
+    np.testing.assert_allclose(np.asarray(uv[1]), np.asarray(uv1), atol=1e-4)
+    # Against the independent projection of this file (the Jackal camera, pitched).
+    uvj, dj = project_trajectories(actions, JACKAL)
+    pts = np.asarray(jax.vmap(lambda a: rollout_unicycle(a))(actions)[..., :2]).reshape(-1, 2)
+    ref, ref_depth = project_np(JACKAL, pts)
+    np.testing.assert_allclose(np.asarray(dj).reshape(-1), ref_depth, rtol=1e-5, atol=1e-5)
+    ok = ref_depth > 0.1
+    np.testing.assert_allclose(np.asarray(uvj).reshape(-1, 2)[ok], ref[ok], rtol=1e-4, atol=1e-2)

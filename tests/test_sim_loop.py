@@ -10,7 +10,7 @@ from halo_jax.sim import world as W
 from halo_jax.sim.dynamics import (RobotState, footprint_clearance, in_collision, initial_robot_state, step_pedestrians,
                                    step_robot)
 from halo_jax.sim.loop import SimConfig, SimState, goal_in_robot_frame, make_episode, observe
-from halo_jax.sim.viz import save_episode_gif, save_map_png
+from halo_jax.viz.sim import save_episode_gif, save_map_png
 
 ROBOT = RobotConfig.jackal()
 

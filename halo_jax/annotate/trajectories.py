@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from halo_jax.geometry import CameraConfig, ground_homography, rollout_unicycle
+from halo_jax.geometry import CameraConfig, project_trajectories
 from halo_jax.preferences import action_grid
 
 __all__ = ["ProjectionConfig", "camera_for_episode", "make_projector", "polylines"]
@@ -55,25 +55,10 @@ def camera_for_episode(meta: dict, image_hw: tuple[int, int], override: str | No
     return camera.resized(int(w), int(h)), str(name), note
 
 
-def _project(reference, homography, *, horizon_s, dt):
-    """reference (2,), homography (3,3) -> grid (25,2), uv (25,P,2) pixels, depth (25,P) m."""
+def _project(reference, *, camera, horizon_s, dt):
+    """reference (2,) -> grid (25,2), uv (25,P,2) pixels, depth (25,P) m."""
     grid = action_grid(reference)
-    poses = jax.vmap(lambda a: rollout_unicycle(a, horizon_s, dt))(grid)  # (25, P, 3)
-    return (grid,) + _project_poses(poses, homography)
-
-
-def _project_poses(poses, homography):
-    ground = jnp.concatenate([poses[..., :2], jnp.ones_like(poses[..., :1])], axis=-1)
-    uvw = ground @ homography.T  # third row of K @ [R|t] is the camera depth
-    depth = uvw[..., 2]
-    safe = jnp.where(jnp.abs(depth) > 1e-9, depth, 1.0)
-    return uvw[..., :2] / safe[..., None], depth
-
-
-def _project_actions(actions, homography, *, horizon_s, dt):
-    """actions (N,2), homography (3,3) -> uv (N,P,2), depth (N,P)."""
-    poses = jax.vmap(lambda a: rollout_unicycle(a, horizon_s, dt))(actions)
-    return _project_poses(poses, homography)
+    return (grid,) + project_trajectories(grid, camera, horizon_s=horizon_s, dt=dt)
 
 
 def make_projector(camera: CameraConfig, config: ProjectionConfig = ProjectionConfig()):
@@ -83,13 +68,12 @@ def make_projector(camera: CameraConfig, config: ProjectionConfig = ProjectionCo
     polylines}; each polyline is a list of [u, v] pixels (rounded to 0.1 px) of consecutive points
     in front of the camera. Both functions are jitted once here.
     """
-    homography = ground_homography(camera)
-    grid_fn = jax.jit(partial(_project, horizon_s=config.horizon_s, dt=config.dt))
-    act_fn = jax.jit(partial(_project_actions, horizon_s=config.horizon_s, dt=config.dt))
+    grid_fn = jax.jit(partial(_project, camera=camera, horizon_s=config.horizon_s, dt=config.dt))
+    act_fn = jax.jit(partial(project_trajectories, camera=camera, horizon_s=config.horizon_s, dt=config.dt))
     limit = 4.0 * max(camera.width, camera.height)
 
     def project(reference):
-        grid, uv, depth = grid_fn(jnp.asarray(reference, jnp.float32), homography)
+        grid, uv, depth = grid_fn(jnp.asarray(reference, jnp.float32))
         grid, uv, depth = np.asarray(grid), np.asarray(uv), np.asarray(depth)
         return {
             "grid": [[round(float(a), 4), round(float(b), 4)] for a, b in grid],
@@ -99,7 +83,7 @@ def make_projector(camera: CameraConfig, config: ProjectionConfig = ProjectionCo
 
     def project_actions(actions):
         actions = np.asarray(actions, np.float32).reshape(-1, 2)
-        uv, depth = act_fn(jnp.asarray(actions), homography)
+        uv, depth = act_fn(jnp.asarray(actions))
         uv, depth = np.asarray(uv), np.asarray(depth)
         return [polylines(uv[k], depth[k], config.min_depth_m, limit) for k in range(actions.shape[0])]
 

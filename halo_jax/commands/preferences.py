@@ -35,7 +35,7 @@ def run_grid(args) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from halo_jax.grid_demo import grid_supervision
+    from halo_jax.viz.grid_demo import grid_supervision
 
     answers = _answers(args.answers)
     sup = grid_supervision((args.v, args.omega), answers, args.danger)
@@ -53,7 +53,7 @@ def run_grid(args) -> int:
 
 
 def run_demo(args) -> int:
-    from halo_jax.grid_demo import GridDemoConfig, run_grid_demo
+    from halo_jax.viz.grid_demo import GridDemoConfig, run_grid_demo
 
     summary = run_grid_demo(args.out, GridDemoConfig(camera=args.camera))
     for name, info in summary["patterns"].items():

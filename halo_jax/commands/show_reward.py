@@ -32,31 +32,9 @@ def parse_frames(text: str, n: int) -> list[int]:
     return frames
 
 
-def project_trajectories(actions, camera, horizon_s: float = 3.0, dt: float = 0.1):
-    """(A, 2) actions -> list of (k, 2) pixel polylines (points in front of the camera, in the image)."""
-    import jax
-    import numpy as np
-
-    from halo_jax.geometry import ground_homography, rollout_unicycle
-
-    poses = np.asarray(jax.vmap(lambda a: rollout_unicycle(a, horizon_s, dt))(np.asarray(actions, np.float32)))
-    h = np.asarray(ground_homography(camera), np.float64)
-    lines = []
-    for p in poses:
-        g = np.concatenate([p[:, :2], np.ones((p.shape[0], 1))], axis=1) @ h.T
-        front = g[:, 2] > 1e-6
-        uv = g[front, :2] / g[front, 2:3]
-        lines.append(uv)
-    return lines
-
-
 def run(args) -> int:
     from pathlib import Path
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
 
     from halo_jax.data.answers import read_answers
@@ -66,6 +44,7 @@ def run(args) -> int:
     from halo_jax.io import save_figure
     from halo_jax.export import load_reward
     from halo_jax.reward.dataset import preference_targets
+    from halo_jax.viz.reward_frames import reward_frames_figure
 
     scorer = load_reward(args.bundle)
     ep = read_episode(args.episode)
@@ -87,34 +66,9 @@ def run(args) -> int:
     actions, rankings, _ = preference_targets(np.asarray(refs, np.float32), np.asarray(ans, bool), scorer.grid)
     rewards = np.asarray(scorer.score(np.asarray(feats[frames]), actions))
 
-    fig, axes = plt.subplots(len(frames), 2, figsize=(9, 4.4 * len(frames)), squeeze=False)
-    cmap = plt.get_cmap("viridis")
-    for row, f in enumerate(frames):
-        img = eval_transform(ep.image(f), transform)
-        lines = project_trajectories(actions[row], cam, scorer.model.horizon_s)
-        r = rewards[row]
-        rn = (r - r.min()) / max(float(r.max() - r.min()), 1e-9)
-        pos = np.empty(len(r))
-        pos[rankings[row]] = np.arange(len(r))
-        tn = 1.0 - pos / max(len(r) - 1, 1)
-        best = int(np.argmax(r))
-        for col, (values, title) in enumerate([
-                (rn, f"frame {f}: predicted reward (best #{best})"),
-                (tn, f"frame {f}: target ranking" + ("" if answers.answered[f] else " (not answered)"))]):
-            ax = axes[row, col]
-            ax.imshow(img)
-            order = np.argsort(values)  # best drawn last, on top
-            for k in order:
-                uv = lines[k]
-                if len(uv) > 1:
-                    ax.plot(uv[:, 0], uv[:, 1], color=cmap(values[k]), lw=2.5 if k == 12 else 1.5,
-                            ls="--" if k == 12 else "-")
-            ax.set_xlim(0, cam.width)
-            ax.set_ylim(cam.height, 0)
-            ax.set_title(title, fontsize=9)
-            ax.axis("off")
-    sm = plt.cm.ScalarMappable(cmap=cmap)
-    fig.colorbar(sm, ax=axes.ravel().tolist(), shrink=0.6, label="normalised reward / rank (1 = best); dashed = reference")
+    images = [eval_transform(ep.image(f), transform) for f in frames]
+    fig = reward_frames_figure(images, actions, rewards, rankings, cam, horizon_s=scorer.model.horizon_s,
+                               frames=frames, answered=[bool(answers.answered[f]) for f in frames])
     out = Path(args.out) if args.out else Path(args.episode) / "reward_frames.png"
     save_figure(fig, out, dpi=90)
     print(str(out))

@@ -14,7 +14,7 @@ from halo_jax.io import atomic_write_bytes, save_figure
 
 __all__ = ["draw_map", "save_map_png", "save_episode_gif"]
 
-_TRAJ_COLOURS = ["#e41a1c", "#377eb8", "#ff7f00", "#984ea3", "#00b3b3", "#a65628", "#f781bf", "#4daf4a"]
+TRAJECTORY_COLOURS = ["#e41a1c", "#377eb8", "#ff7f00", "#984ea3", "#00b3b3", "#a65628", "#f781bf", "#4daf4a"]
 
 
 def _plt():
@@ -80,7 +80,7 @@ def draw_map(ax, world, *, ped_tracks=None, trajectories=None, robot_width_m=Non
         traj = np.asarray(traj)
         if time_index is not None:
             traj = traj[: time_index + 1]
-        colour = _TRAJ_COLOURS[k % len(_TRAJ_COLOURS)]
+        colour = TRAJECTORY_COLOURS[k % len(TRAJECTORY_COLOURS)]
         ax.plot(traj[:, 0], traj[:, 1], "-", color=colour, lw=2.0, label=label)
         if robot_width_m is not None and len(traj):
             ax.add_patch(Circle(traj[-1, :2], robot_width_m / 2, fc="none", ec=colour, lw=1.5))

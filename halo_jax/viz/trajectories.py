@@ -1,31 +1,36 @@
-"""Drawing candidate trajectories on camera images (host-side, OpenCV + NumPy).
+"""Candidate trajectories drawn on camera images (host-side, OpenCV + NumPy).
 
-Used by the grid demo and the qualitative reward figures: each candidate's 3-s arc is
-projected through the ground homography and drawn as a polyline coloured by a score.
+Used by the grid demo and the benchmark's reward heat-maps: each candidate's 3-s arc is
+projected by `halo_jax.geometry.project_trajectories` and drawn as a polyline coloured by a score.
 """
 
 from __future__ import annotations
 
 import cv2
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-from halo_jax.geometry import CameraConfig, ground_homography, rollout_unicycle
+from halo_jax.geometry import CameraConfig, ground_homography, project_trajectories
+from halo_jax.io import atomic_write_bytes
+
+# Points closer to the camera than this along its axis are not drawn (m; ours: they project far
+# outside the image or behind it).
+MIN_DEPTH_M = 1e-6
 
 
-def project_trajectories(actions, camera: CameraConfig, *, horizon_s: float = 3.0, dt: float = 0.1):
-    """Pixel polylines of the arcs of `actions` (A, 2).
+def pixel_paths(actions, camera: CameraConfig, *, horizon_s: float = 3.0, dt: float = 0.1):
+    """Host pixel paths of the arcs of `actions` (A, 2): uv (A, T+1, 2) float64 and valid
+    (A, T+1) bool (the point lies in front of the camera)."""
+    uv, depth = project_trajectories(jnp.asarray(actions, jnp.float32), camera, horizon_s=horizon_s, dt=dt)
+    return np.asarray(uv, np.float64), np.asarray(depth) > MIN_DEPTH_M
 
-    Returns:
-      uv: (A, T+1, 2) float pixels; valid: (A, T+1) bool (point in front of the camera).
-    """
-    poses = jax.vmap(lambda a: rollout_unicycle(a, horizon_s, dt))(jnp.asarray(actions, jnp.float32))
-    xy1 = np.concatenate([np.asarray(poses[..., :2], np.float64), np.ones(poses.shape[:-1] + (1,))], -1)
-    hom = xy1 @ np.asarray(ground_homography(camera), np.float64).T
-    valid = hom[..., 2] > 1e-6
-    uv = hom[..., :2] / np.where(valid, hom[..., 2], 1.0)[..., None]
-    return uv, valid
+
+def save_png(path, rgb: np.ndarray) -> None:
+    """Write an (H, W, 3) uint8 RGB image as PNG atomically."""
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise RuntimeError(f"{path}: OpenCV could not encode the PNG")
+    atomic_write_bytes(path, buf.tobytes())
 
 
 def score_colors(scores, cmap: str = "RdYlGn") -> np.ndarray:
@@ -47,7 +52,7 @@ def draw_trajectories(image, actions, camera: CameraConfig, scores=None, *, high
     coloured by `scores` (worst first, so the best lie on top); `highlight` is drawn white and thick.
     """
     out = np.ascontiguousarray(np.asarray(image, np.uint8).copy())
-    uv, valid = project_trajectories(actions, camera, horizon_s=horizon_s)
+    uv, valid = pixel_paths(actions, camera, horizon_s=horizon_s)
     n = uv.shape[0]
     scores = np.zeros(n) if scores is None else np.asarray(scores, np.float64)
     colors = score_colors(scores)

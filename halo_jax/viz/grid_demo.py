@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from halo_jax.io import atomic_write_bytes, save_figure
+from halo_jax.viz.trajectories import save_png
 
 PATTERNS = {
     "all allowed": ([True, True, True, True], False),
@@ -39,14 +40,6 @@ class GridDemoConfig:
     reference: tuple[float, float] = (1.2, 0.2)
     corrective: tuple[float, float] = (0.4, -0.8)
     camera: str = "jackal"
-
-
-def _save_png(path: Path, rgb: np.ndarray) -> None:
-    import cv2
-
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    assert ok
-    atomic_write_bytes(path, buf.tobytes())
 
 
 def grid_supervision(reference, answers, danger):
@@ -75,7 +68,7 @@ def run_grid_demo(out_dir: str | os.PathLike, config: GridDemoConfig = GridDemoC
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from halo_jax.draw import draw_trajectories, ground_checkerboard
+    from halo_jax.viz.trajectories import draw_trajectories, ground_checkerboard
     from halo_jax.geometry import CameraConfig, trajectory_masks
 
     out = Path(out_dir)
@@ -139,7 +132,7 @@ def run_grid_demo(out_dir: str | os.PathLike, config: GridDemoConfig = GridDemoC
         tiles = np.pad(m.reshape(5, 5, 32, 32), ((0, 0), (0, 0), (1, 1), (1, 1)), constant_values=0.5)
         tiles = tiles.transpose(0, 2, 1, 3).reshape(5 * 34, 5 * 34)
         big = np.kron(tiles, np.ones((3, 3)))
-        _save_png(out / f"masks_{label}.png", np.repeat((big * 255).astype(np.uint8)[..., None], 3, -1))
+        save_png(out / f"masks_{label}.png", np.repeat((big * 255).astype(np.uint8)[..., None], 3, -1))
         summary[f"mask_cells_{label}"] = [int(x) for x in m.reshape(25, -1).sum(-1)]
 
     atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())

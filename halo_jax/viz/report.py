@@ -1,0 +1,131 @@
+"""The benchmark report's figures: every method's path over the map, and the HALO reward of a
+candidate grid drawn on a camera frame (matplotlib, Agg backend; writes through `halo_jax.io`).
+
+`halo_jax.benchmark.report` reads the run's files and decides what to show; this module only draws.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from halo_jax.io import save_figure
+
+__all__ = ["save_trajectory_plots", "save_reward_heatmap"]
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save_fig(fig, path: Path, dpi: int = 110) -> None:
+    save_figure(fig, path, dpi=dpi, bbox_inches="tight")
+
+
+def save_trajectory_plots(out: Path, worlds, arr: dict, scenarios, trials: int, methods, robot_width_m: float,
+                          *, labels: dict | None = None) -> list[Path]:
+    """Per scenario, `trajectories_<scenario>.png` (its first trial, every method over the map, the
+    expert dashed) and `trials_<scenario>.png` (all trials, one small map each) in `out`.
+
+    Args:
+      worlds: the stacked evaluation worlds, trials of scenario s at s * trials + t.
+      arr: {"<method>/path": (N, T, >=2), "<method>/metric/success": (N,), "expert/path": ...}.
+      labels: legend label per method (default the method's key).
+    Returns: the paths written.
+    """
+    from halo_jax.sim.world import unstack_world
+    from halo_jax.viz.sim import TRAJECTORY_COLOURS, draw_map
+
+    labels = labels or {}
+    plt = _plt()
+    out = Path(out)
+    written = []
+    for s, scen in enumerate(scenarios):
+        # The scenario's first trial, every method over the map; the expert dashed.
+        i = s * trials
+        world = unstack_world(worlds, i)
+        fig, ax = plt.subplots(figsize=(6.4, 6.4))
+        paths = {}
+        for m in methods:
+            ok = bool(arr[f"{m}/metric/success"][i])
+            paths[f"{labels.get(m, m)} ({'success' if ok else 'fail'})"] = arr[f"{m}/path"][i]
+        draw_map(ax, world, trajectories=paths, robot_width_m=robot_width_m)
+        e = arr["expert/path"][i]
+        ax.plot(e[:, 0], e[:, 1], "--", color="k", lw=2.0, label="expert")
+        ax.legend(loc="upper left", fontsize=7, framealpha=0.8)
+        ax.set_title(f"{scen}: trial 1 of {trials}")
+        path = out / f"trajectories_{scen}.png"
+        _save_fig(fig, path)
+        written.append(path)
+        # All trials, one small panel each.
+        cols = min(5, trials)
+        rows = int(np.ceil(trials / cols))
+        fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.2 * rows), squeeze=False)
+        for t in range(rows * cols):
+            ax = axes[t // cols][t % cols]
+            if t >= trials:
+                ax.set_axis_off()
+                continue
+            j = s * trials + t
+            draw_map(ax, unstack_world(worlds, j))
+            for k, m in enumerate(methods):
+                p = arr[f"{m}/path"][j]
+                ax.plot(p[:, 0], p[:, 1], "-", color=TRAJECTORY_COLOURS[k % len(TRAJECTORY_COLOURS)], lw=1.2,
+                        label=labels.get(m, m) if t == 0 else None)
+            e = arr["expert/path"][j]
+            ax.plot(e[:, 0], e[:, 1], "--", color="k", lw=1.2, label="expert" if t == 0 else None)
+            ax.set_title(f"trial {t + 1}", fontsize=8)
+            ax.set_xlabel("")
+            ax.set_ylabel("")
+            ax.tick_params(labelsize=6)
+        # One legend from the first panel (every panel draws its own start and goal markers).
+        handles, legend = axes[0][0].get_legend_handles_labels()
+        fig.legend(handles, legend, loc="lower center", ncol=min(len(legend), 5), fontsize=7)
+        fig.suptitle(scen)
+        path = out / f"trials_{scen}.png"
+        _save_fig(fig, path, dpi=80)
+        written.append(path)
+    return written
+
+
+def save_reward_heatmap(path: Path, image, actions, camera, rewards, grid_shape: tuple[int, int], *,
+                        title: str = "") -> None:
+    """One frame's figure: the candidate arcs on the image coloured by reward (best white), beside
+    the rewards as an (n_v, n_w) heat-map over the grid.
+
+    Args:
+      image: (H, W, 3) uint8 RGB, the encoder's view that `camera` describes.
+      actions: (n_v * n_w, 2) the candidate grid, row-major in (v, omega).
+      rewards: (n_v * n_w,) the predicted rewards.
+    """
+    from halo_jax.viz.trajectories import draw_trajectories
+
+    img = np.asarray(image)
+    r = np.asarray(rewards)
+    actions = np.asarray(actions)
+    n_v, n_w = grid_shape
+    # Small frames are upscaled so that the arcs stay legible.
+    scale = 3 if img.shape[0] < 200 else 2
+    big = np.repeat(np.repeat(img, scale, 0), scale, 1)
+    cam = camera.resized(camera.width * scale, camera.height * scale)
+    drawn = draw_trajectories(big, actions, cam, r, highlight=int(np.argmax(r)))
+    plt = _plt()
+    fig, (a0, a1) = plt.subplots(1, 2, figsize=(9.0, 4.2), gridspec_kw={"width_ratios": [1.3, 1.0]})
+    a0.imshow(drawn)
+    a0.set_axis_off()
+    a0.set_title(title, fontsize=8)
+    grid = r.reshape(n_v, n_w)
+    im = a1.imshow(grid, cmap="RdYlGn", origin="lower")
+    a1.set_xticks(range(n_w), [f"{w:+.2f}" for w in actions[:n_w, 1]], fontsize=7)
+    a1.set_yticks(range(n_v), [f"{v:.2f}" for v in actions[::n_w, 0]], fontsize=7)
+    a1.set_xlabel("omega (rad/s)")
+    a1.set_ylabel("v (m/s)")
+    a1.set_title("HALO reward of the 5x5 grid (centre = reference)", fontsize=8)
+    fig.colorbar(im, ax=a1, fraction=0.046)
+    _save_fig(fig, path)
