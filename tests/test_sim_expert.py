@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from halo_jax.robots import RobotConfig
+from halo_jax.sim import families as F
 from halo_jax.sim import world as W
 from halo_jax.sim.expert import (cost_to_go, cut_danger_trace, danger_init, expert_init, make_danger_policy,
                                  make_expert_policy)
@@ -48,7 +49,7 @@ def test_wavefront_equals_dijkstra():
 
 def test_expert_reaches_the_goal_without_collision_in_every_training_family():
     seeds = range(4)
-    worlds = [W.make_world(f, s) for f in W.TRAIN_FAMILIES for s in seeds]
+    worlds = [F.make_world(f, s) for f in W.TRAIN_FAMILIES for s in seeds]
     ws = W.stack_worlds(worlds)
     cfg = SimConfig(camera=None, max_steps=420)
     carry = jax.vmap(lambda w: expert_init(w, ROBOT))(ws)
@@ -77,7 +78,7 @@ def test_expert_reaches_the_goal_without_collision_in_every_training_family():
 
 
 def test_danger_run_is_cut_before_the_collision():
-    b = W._Builder(W.WorldShape(raster_hw=(64, 96), cell_m=0.25, max_boxes=2, max_cylinders=2, max_pedestrians=2),
+    b = F.WorldBuilder(W.WorldShape(raster_hw=(64, 96), cell_m=0.25, max_boxes=2, max_cylinders=2, max_pedestrians=2),
                    np.random.default_rng(0), background=W.SIDEWALK)
     b.box(9.0, 10.0, 0.3, 1.0, 1.0, (200, 50, 50))
     w = b.build(start=(3.0, 10.0, 0.0), goal=(20.0, 10.0), family="sidewalk")
@@ -96,7 +97,7 @@ def test_danger_run_is_cut_before_the_collision():
 def test_run_danger_batches_cut_runs():
     from halo_jax.sim.expert import run_danger
 
-    b = W._Builder(W.WorldShape(raster_hw=(64, 96), cell_m=0.25, max_boxes=2, max_cylinders=2, max_pedestrians=2),
+    b = F.WorldBuilder(W.WorldShape(raster_hw=(64, 96), cell_m=0.25, max_boxes=2, max_cylinders=2, max_pedestrians=2),
                    np.random.default_rng(0), background=W.SIDEWALK)
     b.cyl(8.0, 10.3, 0.5, 1.0, (0, 120, 0))
     w = b.build(start=(3.0, 10.0, 0.0), goal=(20.0, 10.0), family="sidewalk")

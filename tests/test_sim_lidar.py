@@ -4,12 +4,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from halo_jax.sim import families as F
 from halo_jax.sim import world as W
 from halo_jax.sim.lidar import LidarConfig, lidar_scan, scan_angles
 
 
 def _scene():
-    b = W._Builder(W.WorldShape(raster_hw=(16, 16), cell_m=1.0, max_boxes=4, max_cylinders=3, max_pedestrians=2),
+    b = F.WorldBuilder(W.WorldShape(raster_hw=(16, 16), cell_m=1.0, max_boxes=4, max_cylinders=3, max_pedestrians=2),
                    np.random.default_rng(0))
     b.box(5.0, 0.0, 0.1, 2.0, 2.0, (200, 0, 0))                      # wall: face at x = 4.9
     b.box(0.0, 3.0, 2.0, 0.05, 2.0, (170, 200, 210), glass=True)     # glass pane left of the robot
@@ -68,7 +69,7 @@ def test_scan_against_brute_force_circle_distances():
 
 
 def test_scan_vmaps():
-    ws = W.stack_worlds([W.make_world("corridor", s) for s in range(2)])
+    ws = W.stack_worlds([F.make_world("corridor", s) for s in range(2)])
     r = jax.jit(jax.vmap(lambda w, p: lidar_scan(w, p)))(ws, ws.start)
     assert r.shape == (2, 360)
     assert np.all(np.asarray(r)[np.isfinite(np.asarray(r))] > 0.1)

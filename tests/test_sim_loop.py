@@ -6,6 +6,7 @@ import numpy as np
 
 from halo_jax.geometry import CameraConfig
 from halo_jax.robots import RobotConfig
+from halo_jax.sim import families as F
 from halo_jax.sim import world as W
 from halo_jax.sim.dynamics import (RobotState, footprint_clearance, in_collision, initial_robot_state, step_pedestrians,
                                    step_robot)
@@ -16,7 +17,7 @@ ROBOT = RobotConfig.jackal()
 
 
 def _empty(build=lambda b: None, start=(2.0, 5.0, 0.0), goal=(8.0, 5.0)):
-    b = W._Builder(W.WorldShape(raster_hw=(40, 40), cell_m=0.25, max_boxes=2, max_cylinders=2, max_pedestrians=2),
+    b = F.WorldBuilder(W.WorldShape(raster_hw=(40, 40), cell_m=0.25, max_boxes=2, max_cylinders=2, max_pedestrians=2),
                    np.random.default_rng(0), background=W.SIDEWALK)
     build(b)
     return b.build(start=start, goal=goal, family="sidewalk")
@@ -105,7 +106,7 @@ def test_scan_episode_matches_a_python_loop_and_freezes_when_done():
 
 
 def test_visuals_write_png_and_gif(tmp_path):
-    w = W.make_world("eval_crosswalk", 0)
+    w = F.make_world("eval_crosswalk", 0)
     poses = np.stack([np.linspace(4, 10, 6), np.full(6, 7.0), np.zeros(6)], -1)
     peds = np.repeat(np.asarray(w.ped_pos)[None], 6, 0)
     save_map_png(tmp_path / "map.png", w, ped_tracks=peds, trajectories={"expert": poses, "dwa": poses + 0.5},

@@ -3,6 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from halo_jax.robots import RobotConfig
+from halo_jax.sim import families as F
 from halo_jax.sim import world as W
 from halo_jax.sim.oracle import OracleConfig, annotate_episode, frame_answers, hold_answers
 
@@ -12,7 +13,7 @@ _answer = jax.jit(lambda w, p, a, pp, pv: frame_answers(w, p, a, pp, pv, ROBOT, 
 
 
 def _scene(build):
-    b = W._Builder(W.WorldShape(raster_hw=(80, 80), cell_m=0.25, max_boxes=3, max_cylinders=2, max_pedestrians=2),
+    b = F.WorldBuilder(W.WorldShape(raster_hw=(80, 80), cell_m=0.25, max_boxes=3, max_cylinders=2, max_pedestrians=2),
                    np.random.default_rng(0), background=W.SIDEWALK)
     build(b)
     # Robot at (5, 10) facing +x in every scene.

@@ -7,7 +7,7 @@ from halo_jax.data.episode import read_episode
 from halo_jax.data.extract import ExtractConfig, extract_bag
 from halo_jax.errors import InputError
 from halo_jax.robots import RobotConfig
-from halo_jax.sim import world as W
+from halo_jax.sim import families as F
 from halo_jax.sim.expert import expert_init, make_expert_policy
 from halo_jax.sim.loop import SimConfig, make_episode
 from halo_jax.sim.record import annotate_extracted, record_drive, render_trace
@@ -17,7 +17,7 @@ ROBOT = RobotConfig.jackal()
 
 
 def test_recorded_drive_extracts_and_annotates_round_trip(tmp_path):
-    world = W.make_world("sidewalk", 2)
+    world = F.make_world("sidewalk", 2)
     cfg = SimConfig(camera=None, max_steps=30)
     final, trace, _ = jax.jit(make_episode(make_expert_policy(ROBOT), cfg))(world, expert_init(world, ROBOT),
                                                                             jax.random.key(0))
@@ -52,7 +52,7 @@ def test_recorded_drive_extracts_and_annotates_round_trip(tmp_path):
 
 
 def test_record_refuses_bad_paths(tmp_path):
-    world = W.make_world("plaza", 0)
+    world = F.make_world("plaza", 0)
     with pytest.raises(InputError, match="bag"):
         record_drive(tmp_path / "x.mcap", world, None, 10, default_camera(size=32))
     with pytest.raises(InputError, match="sidecar"):

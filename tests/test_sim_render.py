@@ -5,13 +5,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from halo_jax.geometry import CameraConfig
+from halo_jax.sim import families as F
 from halo_jax.sim import world as W
 from halo_jax.sim.render import RenderConfig, default_camera, render
 
 
 def _scene():
     """A hand-made scene: a wall ahead, a glass pane, a textured bush, a pole and a pedestrian."""
-    b = W._Builder(W.WorldShape(raster_hw=(64, 64), cell_m=0.25, max_boxes=6, max_cylinders=4, max_pedestrians=2),
+    b = F.WorldBuilder(W.WorldShape(raster_hw=(64, 64), cell_m=0.25, max_boxes=6, max_cylinders=4, max_pedestrians=2),
                    np.random.default_rng(0))
     b.paint(W.SIDEWALK, 0.0, 6.0, 16.0, 10.0)
     b.box(12.0, 8.0, 0.2, 3.0, 2.0, (200, 60, 60))                      # wall across the path
@@ -174,7 +175,7 @@ def test_scene_content_is_where_it_should_be():
 
 
 def test_render_vmaps_over_worlds_and_poses():
-    ws = W.stack_worlds([W.make_world("sidewalk", s) for s in range(2)])
+    ws = W.stack_worlds([F.make_world("sidewalk", s) for s in range(2)])
     cam = default_camera(size=32)
     fn = lambda w, p: render(w, p, cam)  # noqa: E731
     imgs = jax.jit(jax.vmap(fn))(ws, ws.start)

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from halo_jax.errors import InputError
+from halo_jax.sim import families as F
 from halo_jax.sim import world as W
 
 
@@ -23,7 +24,7 @@ def _clearance(w, p):
 
 
 def test_same_seed_same_world_and_different_seeds_differ():
-    a, b, c = W.make_world("plaza", 3), W.make_world("plaza", 3), W.make_world("plaza", 4)
+    a, b, c = F.make_world("plaza", 3), F.make_world("plaza", 3), F.make_world("plaza", 4)
     for f in ("terrain_rgb", "box_center", "ped_pos", "goal"):
         np.testing.assert_array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)))
     assert not np.array_equal(np.asarray(a.terrain_rgb), np.asarray(c.terrain_rgb))
@@ -33,7 +34,7 @@ def test_same_seed_same_world_and_different_seeds_differ():
 def test_every_family_has_fixed_shapes_and_free_start_and_goal(family):
     shape = W.WorldShape()
     for seed in range(6):
-        w = W.make_world(family, seed)
+        w = F.make_world(family, seed)
         assert w.terrain.shape == shape.raster_hw and w.terrain_rgb.dtype == np.uint8
         assert w.box_center.shape == (shape.max_boxes, 2) and w.cyl_radius.shape == (shape.max_cylinders,)
         assert w.ped_pos.shape == (shape.max_pedestrians, 2)
@@ -46,16 +47,16 @@ def test_every_family_has_fixed_shapes_and_free_start_and_goal(family):
 
 
 def test_scenarios_mirror_the_paper():
-    cross = W.make_world("eval_crosswalk", 0)
+    cross = F.make_world("eval_crosswalk", 0)
     assert np.any(np.asarray(cross.terrain) == W.CROSSWALK) and int(cross.ped_valid.sum()) >= 2
-    low = W.make_world("eval_lowlight", 0)
+    low = F.make_world("eval_lowlight", 0)
     assert float(low.light) < 0.5 and float(low.noise) > 0 and int(low.ped_valid.sum()) >= 2
-    hall = W.make_world("eval_glass_hallway", 0)
+    hall = F.make_world("eval_glass_hallway", 0)
     assert int(hall.box_glass.sum()) >= 4 and np.all(np.asarray(hall.terrain) == W.FLOOR)
 
 
 def test_stack_save_load_roundtrip(tmp_path):
-    ws = W.stack_worlds([W.make_world(f, 0) for f in W.TRAIN_FAMILIES])
+    ws = W.stack_worlds([F.make_world(f, 0) for f in W.TRAIN_FAMILIES])
     assert ws.terrain.shape[0] == len(W.TRAIN_FAMILIES)
     one = W.unstack_world(ws, 2)
     W.save_world(tmp_path / "w.npz", one)
@@ -63,10 +64,19 @@ def test_stack_save_load_roundtrip(tmp_path):
     for f in ("terrain", "box_glass", "ped_pref_vel", "family", "start"):
         np.testing.assert_array_equal(np.asarray(getattr(back, f)), np.asarray(getattr(one, f)))
     assert int(back.family) == W.FAMILIES.index("corridor")
+    # Written through halo_jax.io: shared mode, no temporary left behind.
+    assert (tmp_path / "w.npz").stat().st_mode & 0o777 == 0o644
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["w.npz"]
+
+
+def test_family_names_match_the_generators():
+    assert W.FAMILIES == W.TRAIN_FAMILIES + W.EVAL_SCENARIOS == F.FAMILIES
+    for family in W.FAMILIES:
+        assert int(F.make_world(family, 0, W.WorldShape()).family) == W.FAMILIES.index(family)
 
 
 def test_bad_inputs():
     with pytest.raises(InputError, match="family"):
-        W.make_world("moon", 0)
+        F.make_world("moon", 0)
     with pytest.raises(InputError, match="bad.npz"):
         W.load_world("/nonexistent/bad.npz")

@@ -42,9 +42,10 @@ def test_save_png_round_trip(tmp_path):
 
 
 def test_report_figures_are_written(tmp_path):
+    from halo_jax.sim import families as F
     from halo_jax.sim import world as W
 
-    worlds = W.stack_worlds([W.make_world(W.EVAL_SCENARIOS[0], s) for s in range(2)])
+    worlds = W.stack_worlds([F.make_world(W.EVAL_SCENARIOS[0], s) for s in range(2)])
     path = np.stack([np.linspace(0, 5, 8), np.zeros(8)], -1)[None].repeat(2, 0)
     arr = {"dwa/path": path, "dwa/metric/success": np.array([True, False]), "expert/path": path + 0.2}
     written = save_trajectory_plots(tmp_path, worlds, arr, ["crosswalk"], 2, ["dwa"], 0.5, labels={"dwa": "DWA"})

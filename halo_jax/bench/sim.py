@@ -15,12 +15,13 @@ def bench_sim_step() -> dict:
     import jax
     import jax.numpy as jnp
 
+    from halo_jax.sim import families as F
     from halo_jax.sim import world as W
     from halo_jax.sim.loop import SimConfig, make_episode
 
     n_trials, n_steps = 10, 10
     cfg = SimConfig(max_steps=n_steps)
-    worlds = W.stack_worlds([W.make_world(W.EVAL_SCENARIOS[i % 3], i) for i in range(n_trials)])
+    worlds = W.stack_worlds([F.make_world(W.EVAL_SCENARIOS[i % 3], i) for i in range(n_trials)])
 
     def policy(obs, carry):
         # Touch the image so that rendering is not optimised away.

@@ -52,7 +52,8 @@ def trial_worlds(scenario: str, config, *, robot: RobotConfig = RobotConfig.jack
     the start are moved 3 m on along their way.
     """
     from halo_jax.sim.dynamics import in_collision
-    from halo_jax.sim.world import EVAL_SCENARIOS, FAMILIES, make_world, stack_worlds
+    from halo_jax.sim.families import make_world
+    from halo_jax.sim.world import EVAL_SCENARIOS, FAMILIES, stack_worlds
 
     base = make_world(scenario, config.world_seed)
     out = []

@@ -187,7 +187,8 @@ def stage_simulate(ctx: BenchmarkContext) -> dict:
     from halo_jax.sim.expert import run_danger, run_expert
     from halo_jax.sim.loop import SimConfig
     from halo_jax.sim.record import record_drive
-    from halo_jax.sim.world import TRAIN_FAMILIES, make_world, stack_worlds, unstack_world
+    from halo_jax.sim.families import make_world
+    from halo_jax.sim.world import TRAIN_FAMILIES, stack_worlds, unstack_world
 
     p = ctx.preset
     d = p.drives

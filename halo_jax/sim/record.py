@@ -13,8 +13,7 @@ loop itself need not carry images.
 from __future__ import annotations
 
 import functools
-import os
-import tempfile
+import io
 from pathlib import Path
 
 import jax
@@ -22,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from halo_jax.errors import InputError
+from halo_jax.io import atomic_write_bytes
 from halo_jax.robots import RobotConfig
 from halo_jax.sim.lidar import LidarConfig, scan_angles
 from halo_jax.sim.render import RenderConfig, render
@@ -102,11 +102,10 @@ def record_drive(path, world, trace, n_steps: int, camera, robot: RobotConfig = 
               joy_stamps=stamps, joy_axes=axes.astype(np.float32), joy_buttons=np.ones((n, 1), np.int32))
     side = path.with_name(path.name + ".sim.npz")
     save_world(side.with_suffix(".world.npz"), world)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-    with os.fdopen(fd, "wb") as fh:
-        np.savez(fh, stamps=stamps, pose=poses, velocity=vel, action=action, ped_pos=ped_pos, ped_vel=ped_vel,
-                 dt=np.float64(dt))
-    os.replace(tmp, side)
+    buf = io.BytesIO()
+    np.savez(buf, stamps=stamps, pose=poses, velocity=vel, action=action, ped_pos=ped_pos, ped_vel=ped_vel,
+             dt=np.float64(dt))
+    atomic_write_bytes(side, buf.getvalue())
     return path
 
 

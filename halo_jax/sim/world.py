@@ -1,29 +1,25 @@
-"""Worlds: terrain rasters, static obstacles, glass, pedestrians and lighting as fixed-size arrays.
+"""World types and files: terrain rasters, static obstacles, glass, pedestrians and lighting as
+fixed-size arrays, and their .npz files. The world families that fill them are
+`halo_jax.sim.families`.
 
 A `World` is a pytree (flax.struct) whose arrays have the same shapes for every family, set by
 `WorldShape`, so worlds stack along a batch axis (`stack_worlds`) and vmap. Coordinates are
-metres in a world frame with x east, y north, yaw counter-clockwise from +x (DESIGN.md frames).
-Raster cell (i, j) covers x in origin_x + [j, j+1) * cell_m and y in origin_y + [i, i+1) * cell_m.
+metres in a world frame with x east, y north, yaw counter-clockwise from +x (the robot frame's
+convention, lifted to the world). Raster cell (i, j) covers x in origin_x + [j, j+1) * cell_m
+and y in origin_y + [i, i+1) * cell_m.
 
 Obstacles are vertical prisms standing on the ground:
   boxes      centre (2,), half-sizes (2,) along the box's own axes, yaw, height, colour, glass flag;
   cylinders  centre (2,), radius, height, colour, texture amplitude (bushes are textured, poles not);
   pedestrians position (2,), velocity (2,), preferred velocity (2,), radius, height, colour.
 Padding entries have valid = False and sit far away (never hit by rays or collision tests).
-
-Generators are seeded NumPy code on the host (`make_world(family, seed)`); worlds are made once
-per trial, outside jitted code. Training families: 'sidewalk', 'plaza', 'corridor', 'street'.
-Evaluation scenarios mirroring the paper's Table 1: 'eval_crosswalk' (outdoor crosswalk with
-pedestrians), 'eval_lowlight' (low-light pavement with pedestrians), 'eval_glass_hallway'
-(indoor hallway with glass walls and pedestrians).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
+import io
 import os
-import tempfile
 
 import jax
 import jax.numpy as jnp
@@ -31,19 +27,21 @@ import numpy as np
 from flax import struct
 
 from halo_jax.errors import InputError
+from halo_jax.io import atomic_write_bytes
 
 __all__ = [
     "GRASS", "SIDEWALK", "ROAD", "CROSSWALK", "FLOOR", "TERRAIN_NAMES",
-    "WorldShape", "World", "make_world", "stack_worlds", "unstack_world",
+    "WorldShape", "World", "stack_worlds", "unstack_world",
     "save_world", "load_world", "TRAIN_FAMILIES", "EVAL_SCENARIOS", "FAMILIES",
 ]
 
 # Terrain type ids of the raster.
 GRASS, SIDEWALK, ROAD, CROSSWALK, FLOOR = 0, 1, 2, 3, 4
 TERRAIN_NAMES = ("grass", "sidewalk", "road", "crosswalk", "floor")
-# Base colours (RGB 0..255, ours).
-_PALETTE = np.array([[74, 122, 52], [168, 166, 158], [58, 58, 64], [58, 58, 64], [186, 168, 140]], np.float32)
-_FAR = 1.0e4  # where padding entries live (m)
+# World families: `World.family` indexes this tuple; the generators live in `halo_jax.sim.families`.
+TRAIN_FAMILIES = ("sidewalk", "plaza", "corridor", "street")
+EVAL_SCENARIOS = ("eval_crosswalk", "eval_lowlight", "eval_glass_hallway")
+FAMILIES = TRAIN_FAMILIES + EVAL_SCENARIOS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,397 +104,6 @@ class World:
     family: jnp.ndarray           # () int32 index into FAMILIES
 
 
-# ----------------------------------------------------------------------------- builder
-
-
-class _Builder:
-    """Host-side scene under construction (NumPy); `build` pads it into a `World`."""
-
-    def __init__(self, shape: WorldShape, rng: np.random.Generator, background: int = GRASS):
-        self.shape, self.rng = shape, rng
-        rows, cols = shape.raster_hw
-        self.terrain = np.full((rows, cols), background, np.int32)
-        self.stripes = np.zeros((rows, cols), bool)
-        self.boxes: list[tuple] = []
-        self.cyls: list[tuple] = []
-        self.peds: list[tuple] = []
-        c = (np.arange(cols) + 0.5) * shape.cell_m
-        r = (np.arange(rows) + 0.5) * shape.cell_m
-        self.xx, self.yy = np.meshgrid(c, r)
-
-    def paint(self, kind: int, x0, y0, x1, y1):
-        m = (self.xx >= min(x0, x1)) & (self.xx < max(x0, x1)) & (self.yy >= min(y0, y1)) & (self.yy < max(y0, y1))
-        self.terrain[m] = kind
-        return m
-
-    def crosswalk(self, x0, y0, x1, y1, stripe_axis: str):
-        """Zebra crossing over the rectangle; stripes run along `stripe_axis` ('x' or 'y')."""
-        m = self.paint(CROSSWALK, x0, y0, x1, y1)
-        coord = self.xx if stripe_axis == "y" else self.yy
-        self.stripes |= m & (np.mod(coord, 1.0) < 0.5)
-
-    def box(self, cx, cy, hx, hy, height, rgb, yaw=0.0, glass=False):
-        self.boxes.append((cx, cy, hx, hy, yaw, height, *np.asarray(rgb, np.float32) / 255.0, glass))
-
-    def wall(self, x0, y0, x1, y1, height=2.6, rgb=(214, 210, 200), thickness=0.2, glass=False):
-        """A straight wall segment from (x0, y0) to (x1, y1)."""
-        length = math.hypot(x1 - x0, y1 - y0)
-        yaw = math.atan2(y1 - y0, x1 - x0)
-        self.box(0.5 * (x0 + x1), 0.5 * (y0 + y1), 0.5 * length, 0.5 * thickness, height, rgb, yaw, glass)
-
-    def cyl(self, cx, cy, radius, height, rgb, texture=0.0):
-        self.cyls.append((cx, cy, radius, height, *np.asarray(rgb, np.float32) / 255.0, texture))
-
-    def bush(self, cx, cy):
-        r = self.rng.uniform(0.35, 0.7)
-        g = self.rng.uniform(70, 120)
-        self.cyl(cx, cy, r, self.rng.uniform(0.6, 1.2), (g * 0.45, g, g * 0.35), texture=0.35)
-
-    def pole(self, cx, cy):
-        self.cyl(cx, cy, self.rng.uniform(0.06, 0.1), self.rng.uniform(2.5, 3.5), (90, 92, 98))
-
-    def ped(self, x, y, vx, vy):
-        rgb = self.rng.uniform(30, 220, size=3)
-        self.peds.append((x, y, vx, vy, self.rng.uniform(0.22, 0.28), self.rng.uniform(1.55, 1.85), *rgb / 255.0))
-
-    def build(self, *, start, goal, family: str, light=1.0, noise=0.0, sky=None) -> World:
-        s = self.shape
-        # Nobody starts on top of the robot: walkers near the start move on along their way.
-        peds = []
-        for p in self.peds:
-            x, y, vx, vy = p[:4]
-            if math.hypot(x - start[0], y - start[1]) < 2.5:
-                sp = math.hypot(vx, vy)
-                ux, uy = (vx / sp, vy / sp) if sp > 1e-6 else (1.0, 0.0)
-                x, y = x + 4.0 * ux, y + 4.0 * uy
-            peds.append((x, y, *p[2:]))
-        self.peds = peds
-        nb, nc, npd = len(self.boxes), len(self.cyls), len(self.peds)
-        if nb > s.max_boxes or nc > s.max_cylinders or npd > s.max_pedestrians:
-            raise ValueError(f"world {family}: {nb} boxes / {nc} cylinders / {npd} pedestrians exceed {s}")
-        rgb = _PALETTE[self.terrain].copy()
-        # Low-frequency brightness variation (patches of ~1.5 m) and per-cell grain.
-        rows, cols = s.raster_hw
-        coarse = self.rng.normal(0.0, 1.0, size=(rows // 12 + 2, cols // 12 + 2))
-        ci = np.clip(np.arange(rows) / 12.0, 0, coarse.shape[0] - 1.001)
-        cj = np.clip(np.arange(cols) / 12.0, 0, coarse.shape[1] - 1.001)
-        i0, j0 = np.floor(ci).astype(int), np.floor(cj).astype(int)
-        fi, fj = (ci - i0)[:, None], (cj - j0)[None, :]
-        patch = ((1 - fi) * (1 - fj) * coarse[i0][:, j0] + fi * (1 - fj) * coarse[i0 + 1][:, j0]
-                 + (1 - fi) * fj * coarse[i0][:, j0 + 1] + fi * fj * coarse[i0 + 1][:, j0 + 1])
-        amp = np.array([0.12, 0.05, 0.04, 0.04, 0.04], np.float32)[self.terrain]
-        grain = self.rng.normal(0.0, 1.0, size=(rows, cols)) * np.array([0.10, 0.04, 0.05, 0.05, 0.02])[self.terrain]
-        rgb *= (1.0 + amp * patch + grain)[..., None]
-        # Slab joints on sidewalks (every 1.5 m), tile joints indoors (every 0.75 m).
-        jx = np.mod(self.xx, 1.5) < s.cell_m
-        jy = np.mod(self.yy, 1.5) < s.cell_m
-        rgb[(self.terrain == SIDEWALK) & (jx | jy)] *= 0.8
-        tx, ty = np.mod(self.xx, 0.75) < s.cell_m, np.mod(self.yy, 0.75) < s.cell_m
-        rgb[(self.terrain == FLOOR) & (tx | ty)] *= 0.85
-        rgb[self.stripes] = [232, 232, 226]
-        terrain_rgb = np.clip(rgb, 0, 255).astype(np.uint8)
-
-        def pad(rows_, width, count, fill):
-            out = np.tile(np.asarray(fill, np.float32), (count, 1))
-            if rows_:
-                out[: len(rows_)] = np.asarray(rows_, np.float32)[:, :width]
-            return out
-
-        b = pad(self.boxes, 10, s.max_boxes, [_FAR, _FAR, 0.1, 0.1, 0, 0.1, 0, 0, 0, 0])
-        c = pad(self.cyls, 8, s.max_cylinders, [_FAR, _FAR, 0.1, 0.1, 0, 0, 0, 0])
-        p = pad(self.peds, 9, s.max_pedestrians, [_FAR, _FAR, 0, 0, 0.25, 1.7, 0, 0, 0])
-        if sky is None:
-            sky = [[110, 150, 210], [200, 215, 230]]
-        f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
-        return World(
-            terrain=jnp.asarray(self.terrain, jnp.int32), terrain_rgb=jnp.asarray(terrain_rgb),
-            origin=f32([0.0, 0.0]), cell_m=f32(s.cell_m),
-            box_center=f32(b[:, 0:2]), box_half=f32(b[:, 2:4]), box_yaw=f32(b[:, 4]), box_height=f32(b[:, 5]),
-            box_rgb=f32(b[:, 6:9]), box_valid=jnp.arange(s.max_boxes) < nb,
-            box_glass=jnp.asarray(b[:, 9] > 0.5) & (jnp.arange(s.max_boxes) < nb),
-            cyl_center=f32(c[:, 0:2]), cyl_radius=f32(c[:, 2]), cyl_height=f32(c[:, 3]), cyl_rgb=f32(c[:, 4:7]),
-            cyl_texture=f32(c[:, 7]), cyl_valid=jnp.arange(s.max_cylinders) < nc,
-            ped_pos=f32(p[:, 0:2]), ped_vel=f32(p[:, 2:4]), ped_pref_vel=f32(p[:, 2:4]), ped_radius=f32(p[:, 4]),
-            ped_height=f32(p[:, 5]), ped_rgb=f32(p[:, 6:9]), ped_valid=jnp.arange(s.max_pedestrians) < npd,
-            light=f32(light), noise=f32(noise), sky_rgb=f32(np.asarray(sky, np.float32) / 255.0),
-            start=f32(start), goal=f32(goal), family=jnp.asarray(FAMILIES.index(family), jnp.int32),
-        )
-
-
-def _walker(b: _Builder, lane_y, x_range, speed_range=(0.5, 1.3), direction=None, axis="x"):
-    """A pedestrian walking along a lane (constant preferred velocity)."""
-    rng = b.rng
-    d = direction if direction is not None else rng.choice([-1.0, 1.0])
-    speed = rng.uniform(*speed_range)
-    s = rng.uniform(*x_range)
-    if axis == "x":
-        b.ped(s, lane_y, d * speed, 0.0)
-    else:
-        b.ped(lane_y, s, 0.0, d * speed)
-
-
-# ----------------------------------------------------------------------------- training families
-
-
-def _sidewalk(b: _Builder):
-    """Sidewalk through grass, straight or with one right-angle bend; bushes and poles at its edges."""
-    rng = b.rng
-    w = rng.uniform(2.6, 3.4)
-    y0 = rng.uniform(5.0, 7.0)
-    bend = rng.random() < 0.5
-    xb = rng.uniform(14.0, 18.0)  # x of the bend's north-going leg
-    if bend:
-        b.paint(SIDEWALK, 0.0, y0 - w / 2, xb + w / 2, y0 + w / 2)
-        b.paint(SIDEWALK, xb - w / 2, y0 - w / 2, xb + w / 2, 24.0)
-        start, goal = (1.5, y0, 0.0), (xb, 22.0)
-        legs = [("x", y0, (0.5, xb - w / 2 - 0.5)), ("y", xb, (y0 + w / 2 + 0.5, 23.5))]
-    else:
-        y0 = rng.uniform(9.0, 15.0)
-        b.paint(SIDEWALK, 0.0, y0 - w / 2, 24.0, y0 + w / 2)
-        start, goal = (1.5, y0, 0.0), (22.5, y0)
-        legs = [("x", y0, (0.5, 23.5))]
-    for axis, c, (lo, hi) in legs:
-        n = int((hi - lo) / 2.2)
-        for k in range(n):
-            s = lo + (k + rng.uniform(0.2, 0.8)) * (hi - lo) / max(n, 1)
-            side = rng.choice([-1.0, 1.0])
-            kind = rng.random()
-            # Bushes stand on the grass and may overhang the sidewalk's edge by up to 0.3 m;
-            # poles stand on the sidewalk's edge. The middle 1.6 m always stays clear.
-            off = side * (w / 2 + rng.uniform(0.2, 1.0))
-            if kind < 0.55:
-                p = (s, c + off) if axis == "x" else (c + off, s)
-                b.bush(*p)
-            elif kind < 0.8:
-                off = side * rng.uniform(0.85, w / 2 - 0.1)
-                p = (s, c + off) if axis == "x" else (c + off, s)
-                b.pole(*p)
-    # Bushes scattered on the grass further away (scenery).
-    for _ in range(rng.integers(2, 6)):
-        x, y = rng.uniform(1, 23), rng.uniform(1, 23)
-        if b.terrain[int(y / b.shape.cell_m), int(x / b.shape.cell_m)] == GRASS and abs(y - y0) > w / 2 + 1.5:
-            if not bend or abs(x - xb) > w / 2 + 1.5:
-                b.bush(x, y)
-    for _ in range(rng.integers(1, 4)):
-        axis, c, rng_s = legs[rng.integers(len(legs))]
-        _walker(b, c + rng.uniform(-0.6, 0.6), rng_s, axis=axis)
-    return start, goal
-
-
-def _plaza(b: _Builder):
-    """Campus plaza: paved square with grass beds, planter boxes, benches, lamp posts, crossing walkers."""
-    rng = b.rng
-    b.paint(SIDEWALK, 2.0, 2.0, 22.0, 22.0)
-    # Grass beds and planters on a 3 x 3 lattice, leaving walkways between them.
-    for i in range(3):
-        for j in range(3):
-            if rng.random() < 0.35 or (i == 1 and j == 1 and rng.random() < 0.5):
-                continue
-            cx, cy = 5.5 + 6.5 * j + rng.uniform(-0.5, 0.5), 5.5 + 6.5 * i + rng.uniform(-0.5, 0.5)
-            hx, hy = rng.uniform(1.0, 1.8), rng.uniform(1.0, 1.8)
-            if rng.random() < 0.5:
-                b.paint(GRASS, cx - hx, cy - hy, cx + hx, cy + hy)
-                if rng.random() < 0.6:
-                    b.bush(cx, cy)
-            else:
-                b.box(cx, cy, hx, hy, rng.uniform(0.45, 0.8), rng.uniform(110, 160, size=3))
-    for _ in range(rng.integers(2, 5)):  # lamp posts and benches near walkway edges
-        cx, cy = 5.5 + 6.5 * rng.integers(0, 3) + rng.choice([-2.5, 2.5]), 5.5 + 6.5 * rng.integers(0, 3)
-        if rng.random() < 0.5:
-            b.pole(cx, cy)
-        else:
-            b.box(cx, cy, 0.25, 0.8, 0.45, (120, 80, 50))
-    corner = rng.integers(4)
-    starts = [(2.6, 2.6, math.pi / 4), (21.4, 2.6, 3 * math.pi / 4), (21.4, 21.4, -3 * math.pi / 4), (2.6, 21.4, -math.pi / 4)]
-    start = starts[corner]
-    gx, gy, _ = starts[(corner + 2) % 4]
-    for _ in range(rng.integers(2, 6)):
-        lane = 2.25 + 6.5 * rng.integers(0, 4)
-        _walker(b, lane + rng.uniform(-0.3, 0.3), (2.5, 21.5), axis=rng.choice(["x", "y"]))
-    return start, (gx, gy)
-
-
-def _corridor(b: _Builder, glass_prob=0.3):
-    """Indoor hallway with one bend: walls, furniture along the walls, pillars, sometimes glass panes."""
-    rng = b.rng
-    b.terrain[:] = FLOOR
-    w = rng.uniform(2.6, 3.6)
-    y0 = rng.uniform(4.0, 6.0)
-    xb = rng.uniform(14.0, 19.0)
-    # Leg A along x at y0 (from x=0 to the bend), leg B along y at xb (to y=24).
-    south, north = y0 - w / 2, y0 + w / 2
-    west, east = xb - w / 2, xb + w / 2
-
-    def wall(x0, y0_, x1, y1):
-        # Split long walls into segments, some of them glass.
-        n = max(1, int(math.hypot(x1 - x0, y1 - y0_) / 3.0))
-        for k in range(n):
-            a, c = k / n, (k + 1) / n
-            glass = rng.random() < glass_prob
-            b.wall(x0 + a * (x1 - x0), y0_ + a * (y1 - y0_), x0 + c * (x1 - x0), y0_ + c * (y1 - y0_),
-                   rgb=(170, 200, 210) if glass else (214, 210, 200), glass=glass)
-
-    wall(0.0, south, east + 0.1, south)       # outer wall of leg A
-    wall(east, south, east, 24.0)             # outer wall of leg B
-    wall(0.0, north, west, north)             # inner wall of leg A
-    wall(west, north, west, 24.0)             # inner wall of leg B
-    b.wall(0.0, south, 0.0, north)            # dead end behind the start
-    # Furniture and pillars along walls, leaving >= 1.6 m clear.
-    for _ in range(rng.integers(2, 5)):
-        depth = rng.uniform(0.25, min(0.5, w - 1.6 - 0.2))
-        length = rng.uniform(0.4, 1.0)
-        if rng.random() < 0.5:
-            x = rng.uniform(3.0, west - 1.0)
-            y = south + 0.1 + depth / 2 if rng.random() < 0.5 else north - 0.1 - depth / 2
-            b.box(x, y, length / 2, depth / 2, rng.uniform(0.7, 1.2), rng.uniform(60, 160, size=3))
-        else:
-            y = rng.uniform(north + 1.0, 22.0)
-            x = west + 0.1 + depth / 2 if rng.random() < 0.5 else east - 0.1 - depth / 2
-            b.box(x, y, depth / 2, length / 2, rng.uniform(0.7, 1.2), rng.uniform(60, 160, size=3))
-    if rng.random() < 0.5:
-        b.cyl(rng.uniform(4.0, west - 2.0), south + 0.35, 0.25, 2.6, (200, 196, 188))
-    for _ in range(rng.integers(1, 3)):
-        if rng.random() < 0.5:
-            _walker(b, y0 + rng.uniform(-0.5, 0.5), (2.0, west - 0.5), axis="x")
-        else:
-            _walker(b, xb + rng.uniform(-0.5, 0.5), (north + 0.5, 23.0), axis="y")
-    return (1.2, y0, 0.0), (xb, 22.5)
-
-
-def _street(b: _Builder, peds_on_crossing: int = 0, bushes: bool = False):
-    """Road with sidewalks on both sides and a zebra crossing; parked cars; start and goal across."""
-    rng = b.rng
-    road_w = rng.uniform(6.0, 7.5)
-    walk_w = rng.uniform(2.4, 3.2)
-    yr0 = 12.0 - road_w / 2
-    yr1 = 12.0 + road_w / 2
-    b.paint(ROAD, 0.0, yr0, 24.0, yr1)
-    b.paint(SIDEWALK, 0.0, yr0 - walk_w, 24.0, yr0)
-    b.paint(SIDEWALK, 0.0, yr1, 24.0, yr1 + walk_w)
-    xc = rng.uniform(9.0, 15.0)
-    cw = rng.uniform(3.0, 4.0)
-    b.crosswalk(xc - cw / 2, yr0, xc + cw / 2, yr1, stripe_axis="y")
-    # Parked cars along the curbs, away from the crossing.
-    for side in (0, 1):
-        x = rng.uniform(0.5, 3.0)
-        while x < 23.0:
-            if abs(x - xc) > cw / 2 + 3.0 and rng.random() < 0.6:
-                y = yr0 + 1.1 if side == 0 else yr1 - 1.1
-                b.box(x, y, 2.2, 0.9, 1.45, rng.uniform(40, 220, size=3))
-            x += rng.uniform(5.0, 7.0)
-    # Poles and (optionally) bushes on the far edges of the sidewalks.
-    for yy, sgn in ((yr0 - walk_w, 1.0), (yr1 + walk_w, -1.0)):
-        for x in np.arange(rng.uniform(1.0, 4.0), 23.0, rng.uniform(4.0, 6.0)):
-            if abs(x - xc) > cw / 2 + 0.8:
-                b.pole(x, yy + sgn * 0.25)
-        if bushes:
-            for x in np.arange(rng.uniform(0.5, 2.0), 23.5, rng.uniform(2.0, 3.0)):
-                b.bush(x, yy - sgn * rng.uniform(0.45, 0.8))
-    sx = rng.choice([rng.uniform(1.5, xc - 4.0), rng.uniform(xc + 4.0, 22.5)])
-    gx = rng.choice([rng.uniform(1.5, xc - 4.0), rng.uniform(xc + 4.0, 22.5)])
-    ys, yg = yr0 - walk_w / 2, yr1 + walk_w / 2
-    start = (sx, ys, 0.0 if sx < xc else math.pi)
-    for _ in range(rng.integers(1, 3)):
-        _walker(b, rng.choice([ys, yg]) + rng.uniform(-0.4, 0.4), (1.0, 23.0), axis="x")
-    for k in range(peds_on_crossing):
-        d = 1.0 if k % 2 == 0 else -1.0
-        y = rng.uniform(yr0 - 1.0, yr1 + 1.0)
-        b.ped(xc + rng.uniform(-cw / 2 + 0.4, cw / 2 - 0.4), y, 0.0, d * rng.uniform(0.6, 1.1))
-    return start, (gx, yg)
-
-
-# ----------------------------------------------------------------------------- evaluation scenarios
-
-
-def _eval_crosswalk(b: _Builder):
-    """Scenario 1: outdoor crosswalk with pedestrians on it and bushes along the sidewalks."""
-    return _street(b, peds_on_crossing=2, bushes=True)
-
-
-def _eval_lowlight(b: _Builder):
-    """Scenario 2: pavement with pedestrians at night; low curbs (below the LiDAR plane) at its edges."""
-    rng = b.rng
-    w = rng.uniform(3.5, 4.5)
-    y0 = rng.uniform(10.0, 14.0)
-    b.paint(SIDEWALK, 0.0, y0 - w / 2, 24.0, y0 + w / 2)
-    b.paint(ROAD, 0.0, y0 + w / 2 + 0.2, 24.0, 24.0)
-    # A 0.15 m curb separates the pavement from the road: a low box all along the edge.
-    for x in np.arange(0.0, 24.0, 6.0):
-        b.box(x + 3.0, y0 + w / 2 + 0.1, 3.0, 0.1, 0.15, (150, 150, 140))
-    for x in np.arange(rng.uniform(1.0, 3.0), 23.0, rng.uniform(3.0, 5.0)):
-        b.bush(x, y0 - w / 2 - rng.uniform(0.4, 0.9))
-    for x in np.arange(rng.uniform(2.0, 5.0), 23.0, 8.0):
-        b.pole(x, y0 + w / 2 - 0.2)
-    # Pedestrians walking towards the robot and one standing group.
-    for _ in range(3):
-        b.ped(rng.uniform(8.0, 22.0), y0 + rng.uniform(-1.0, 1.0), -rng.uniform(0.5, 1.0), 0.0)
-    x = rng.uniform(9.0, 15.0)
-    b.ped(x, y0 + rng.uniform(-0.6, 0.6), 0.0, 0.0)
-    return (1.5, y0, 0.0), (22.5, y0)
-
-
-def _eval_glass_hallway(b: _Builder):
-    """Scenario 3: indoor hallway lined with glass walls, pedestrians walking towards the robot."""
-    rng = b.rng
-    b.terrain[:] = FLOOR
-    w = rng.uniform(2.8, 3.4)
-    y0 = rng.uniform(10.0, 14.0)
-    south, north = y0 - w / 2, y0 + w / 2
-    for x in np.arange(0.0, 24.0, 3.0):
-        glass_s, glass_n = rng.random() < 0.7, rng.random() < 0.7
-        b.wall(x, south, x + 3.0, south, glass=glass_s, rgb=(170, 200, 210) if glass_s else (214, 210, 200))
-        b.wall(x, north, x + 3.0, north, glass=glass_n, rgb=(170, 200, 210) if glass_n else (214, 210, 200))
-        if x > 0:  # mullions between panes
-            b.box(x, south, 0.08, 0.12, 2.6, (80, 80, 84))
-            b.box(x, north, 0.08, 0.12, 2.6, (80, 80, 84))
-    # Glass partition sticking out into the hallway (the robot must go around it).
-    xg = rng.uniform(9.0, 14.0)
-    side = rng.choice([-1.0, 1.0])
-    depth = w - rng.uniform(2.0, 2.3)
-    yy = south + depth / 2 if side < 0 else north - depth / 2
-    b.box(xg, yy, 0.05, depth / 2, 2.2, (170, 200, 210), glass=True)
-    b.wall(0.0, south, 0.0, north)
-    # Offices behind the glass: furniture the camera sees through the panes.
-    for _ in range(4):
-        b.box(rng.uniform(1.0, 23.0), rng.choice([south - 1.5, north + 1.5]), 0.6, 0.4, 0.9, rng.uniform(60, 160, size=3))
-    for _ in range(2):
-        b.ped(rng.uniform(12.0, 22.0), y0 + rng.uniform(-0.6, 0.6), -rng.uniform(0.5, 1.0), 0.0)
-    return (1.2, y0, 0.0), (22.5, y0)
-
-
-_GENERATORS = {
-    "sidewalk": (_sidewalk, {}),
-    "plaza": (_plaza, {}),
-    "corridor": (_corridor, dict(light=0.85, sky=[[200, 198, 192], [225, 222, 215]])),
-    "street": (_street, {}),
-    "eval_crosswalk": (_eval_crosswalk, {}),
-    "eval_lowlight": (_eval_lowlight, dict(light=0.3, noise=0.05, sky=[[12, 14, 30], [40, 40, 60]])),
-    "eval_glass_hallway": (_eval_glass_hallway, dict(light=0.85, sky=[[200, 198, 192], [225, 222, 215]])),
-}
-FAMILIES = tuple(_GENERATORS)
-TRAIN_FAMILIES = ("sidewalk", "plaza", "corridor", "street")
-EVAL_SCENARIOS = ("eval_crosswalk", "eval_lowlight", "eval_glass_hallway")
-
-
-def make_world(family: str, seed: int, shape: WorldShape = WorldShape()) -> World:
-    """A seeded world of the given family (host NumPy; the same seed gives the same world).
-
-    Args:
-      family: one of FAMILIES (TRAIN_FAMILIES or EVAL_SCENARIOS).
-      seed: integer seed.
-      shape: array sizes (static; the default fits every family).
-    Returns:
-      World with arrays of the sizes in `shape`.
-    """
-    if family not in _GENERATORS:
-        raise InputError(f"family: unknown world family {family!r}; expected one of {', '.join(FAMILIES)}")
-    gen, extra = _GENERATORS[family]
-    rng = np.random.default_rng([int(seed), FAMILIES.index(family)])
-    b = _Builder(shape, rng)
-    start, goal = gen(b)
-    return b.build(start=start, goal=goal, family=family, **extra)
-
-
 def stack_worlds(worlds) -> World:
     """Stack worlds of equal shapes along a new leading axis."""
     return jax.tree.map(lambda *xs: jnp.stack(xs), *worlds)
@@ -509,17 +116,10 @@ def unstack_world(worlds: World, i: int) -> World:
 
 def save_world(path, world: World) -> None:
     """Write a world (or a stacked batch) to an .npz file, atomically."""
-    path = os.fspath(path)
     arrays = {f.name: np.asarray(getattr(world, f.name)) for f in dataclasses.fields(world)}
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".npz.tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def load_world(path) -> World:
