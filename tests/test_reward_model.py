@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 
 from halo_jax.geometry import CameraConfig, trajectory_masks
-from halo_jax.nn.reward_model import (EncoderLayer, MaskCNN, RewardModel, RewardModelConfig, aggregate, dense_apply,
-                                      hash_dropout, model_camera)
+from halo_jax.nn.reward_model import EncoderLayer, MaskCNN, RewardModel, RewardModelConfig, aggregate, model_camera
 
 TINY = RewardModelConfig(d_model=32, num_heads=2, num_layers=1, mlp_dim=64, head_hidden=(16, 16))
 
@@ -39,29 +38,6 @@ def test_full_model_param_shapes_and_output():
     assert "input_proj" not in shapes
     out = jax.eval_shape(lambda p: model.apply(p, f, a), jax.eval_shape(model.init, jax.random.key(0), f, a))
     assert out.shape == (2, 25) and out.dtype == jnp.float32
-
-
-@pytest.mark.parametrize("d_in,d_out", [(8, 24), (24, 8)])
-def test_dense_apply_value_and_gradients_are_the_plain_expressions(d_in, d_out):
-    """The custom backward (wider operand on the left) gives autodiff's gradients of x @ k + b."""
-    k1, k2, k3, k4 = jax.random.split(jax.random.key(0), 4)
-    x = jax.random.normal(k1, (3, 5, d_in))
-    kern = jax.random.normal(k2, (d_in, d_out))
-    bias = jax.random.normal(k3, (d_out,))
-    dy = jax.random.normal(k4, (3, 5, d_out))
-
-    def plain(x, kern, bias):
-        return x @ kern + bias
-
-    np.testing.assert_allclose(dense_apply(x, kern, bias), plain(x, kern, bias), rtol=1e-6, atol=1e-6)
-    got = jax.vjp(dense_apply, x, kern, bias)[1](dy)
-    want = jax.vjp(plain, x, kern, bias)[1](dy)
-    for g, w in zip(got, want):
-        assert g.shape == w.shape
-        np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-5)
-    # And against NumPy: dk = xᵀ dy over all rows, db = Σ dy.
-    np.testing.assert_allclose(got[1], np.einsum("bnd,bnf->df", np.asarray(x), np.asarray(dy)), rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(got[2], np.asarray(dy).sum((0, 1)), rtol=1e-5, atol=1e-5)
 
 
 def _numpy_encoder_layer(p, x, heads):
@@ -200,53 +176,6 @@ def test_dropout_train_vs_eval():
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(g))
 
 
-def test_hash_dropout_mask_statistics_and_determinism():
-    rate = 0.1
-    x = jnp.ones((64, 128, 96))
-    drop = jax.jit(hash_dropout, static_argnums=2)
-    y = np.asarray(drop(x, jax.random.key(7), rate))
-    kept = y != 0
-    n = kept.size
-    # Kept values are scaled by 1/(1-rate): the expectation is unchanged.
-    np.testing.assert_allclose(y[kept], 1 / (1 - rate), rtol=1e-6)
-    # Keep fraction within 5 standard errors of 1 - rate.
-    assert abs(kept.mean() - (1 - rate)) < 5 * np.sqrt(rate * (1 - rate) / n)
-    # Neighbours along every axis and across keys are independent: P(both dropped) ~ rate².
-    d = ~kept
-    for both in (d[:, :, 1:] & d[:, :, :-1], d[:, 1:] & d[:, :-1], d[1:] & d[:-1]):
-        assert abs(both.mean() - rate ** 2) < 5 * np.sqrt(rate ** 2 / both.size)
-    d2 = np.asarray(drop(x, jax.random.key(8), rate)) == 0
-    assert abs((d & d2).mean() - rate ** 2) < 5 * np.sqrt(rate ** 2 / n)
-    # The same key gives the same mask; rate 0 and 1 are identity and zero.
-    np.testing.assert_array_equal(np.asarray(drop(x, jax.random.key(7), rate)), y)
-    np.testing.assert_array_equal(np.asarray(hash_dropout(x, jax.random.key(7), 0.0)), np.asarray(x))
-    assert not np.asarray(hash_dropout(x, jax.random.key(7), 1.0)).any()
-    # Per-bit balance of the hash over the elements (a stuck or biased bit would show).
-    from halo_jax.nn.reward_model import _mix32
-    h = np.asarray(_mix32(_mix32(jax.lax.iota(jnp.uint32, 1 << 16) ^ jnp.uint32(12345)) + jnp.uint32(678)))
-    bits = (h[:, None] >> np.arange(32, dtype=np.uint32)) & 1
-    assert np.all(np.abs(bits.mean(0) - 0.5) < 5 * 0.5 / np.sqrt(h.size))
-
-
-@pytest.mark.parametrize("ci,co,hw", [(1, 4, 32), (4, 8, 16), (8, 4, 16), (4, 1, 16), (3, 2, 5)])
-def test_conv3x3_equals_lax_conv_and_its_gradients(ci, co, hw):
-    from halo_jax.nn.reward_model import conv3x3
-
-    k1, k2, k3, k4 = jax.random.split(jax.random.key(ci * 10 + co), 4)
-    x = jax.random.normal(k1, (3, hw, hw, ci))
-    kern = jax.random.normal(k2, (3, 3, ci, co))
-    bias = jax.random.normal(k3, (co,))
-
-    def ref(x, kern, bias):
-        return jax.lax.conv_general_dilated(x, kern, (1, 1), ((1, 1), (1, 1)),
-                                            dimension_numbers=("NHWC", "HWIO", "NHWC")) + bias
-
-    np.testing.assert_allclose(conv3x3(x, kern, bias), ref(x, kern, bias), rtol=1e-5, atol=1e-5)
-    dy = jax.random.normal(k4, (3, hw, hw, co))
-    for g, w in zip(jax.vjp(conv3x3, x, kern, bias)[1](dy), jax.vjp(ref, x, kern, bias)[1](dy)):
-        np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-4)
-
-
 def test_mask_cnn_params_are_nn_conv_params():
     """Same names, shapes and initial values as the nn.Conv version (old checkpoints still load)."""
     import flax.linen as nn
@@ -266,23 +195,3 @@ def test_mask_cnn_params_are_nn_conv_params():
     p_old = ConvCNN().init(jax.random.key(0), m)
     jax.tree.map(np.testing.assert_array_equal, p_new, p_old)
     np.testing.assert_allclose(MaskCNN().apply(p_new, m), ConvCNN().apply(p_old, m), rtol=1e-5, atol=1e-6)
-
-
-def test_max_pool_2x2_value_and_gradient_equal_reduce_window():
-    import flax.linen as nn
-
-    from halo_jax.nn.reward_model import max_pool_2x2
-
-    x = jax.random.normal(jax.random.key(9), (3, 8, 8, 2))
-    x = jnp.maximum(x, 0.0)  # ReLU zeros: windows with tied maxima
-    x = x.at[0, 0, 0, 0].set(1.0).at[0, 1, 1, 0].set(1.0)  # a tie between two non-zero maxima
-    g = jax.random.normal(jax.random.key(10), (3, 4, 4, 2))
-
-    def ref(x):
-        return nn.max_pool(x, (2, 2), strides=(2, 2))
-
-    np.testing.assert_array_equal(max_pool_2x2(x), ref(x))
-    np.testing.assert_array_equal(jax.vjp(max_pool_2x2, x)[1](g)[0], jax.vjp(ref, x)[1](g)[0])
-    # And under vmap, as the sweeps run it.
-    xs = jnp.stack([x, 2 * x])
-    np.testing.assert_array_equal(jax.vmap(max_pool_2x2)(xs), jax.vmap(ref)(xs))

@@ -86,7 +86,7 @@ class TrainConfig:
       keep_checkpoints: checkpoints kept (ours: 3).
       dropout_rng: PRNG implementation of the per-step dropout key (ours: 'rbg'; 'threefry2x32'
         uses the run key as is). Each dropout layer draws 64 bits from it and hashes them with
-        the element index (`halo_jax.nn.reward_model.hash_dropout`), so the choice costs nothing
+        the element index (`halo_jax.nn.cpu_kernels.hash_dropout`), so the choice costs nothing
         per element either way.
       micro_batch: frames per gradient chunk (ours: None = on CPU as many frames as fit 128 MiB
         of activations, 4 for the paper's model; the whole batch on a GPU; 0 = the whole batch).
