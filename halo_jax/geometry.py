@@ -1,8 +1,11 @@
 """Camera model, ground homography, unicycle rollouts and trajectory masks.
 
-Conventions (DESIGN.md): robot frame x forward, y left, z up, theta counter-clockwise;
+Conventions (ours): robot frame x forward, y left, z up, theta counter-clockwise;
 actions are (v m/s, omega rad/s) with omega > 0 turning left. Camera frame is OpenCV's:
 x right, y down, z along the optical axis. Nothing here imports the rest of the package.
+Public functions check their inputs' ranks and dtypes with chex (at trace time: free under jit);
+a float input of any width is computed in float32, an integer where a float is documented is
+refused rather than cast.
 """
 
 from __future__ import annotations
@@ -58,12 +61,13 @@ class CameraConfig:
 
     @classmethod
     def scand_jackal(cls) -> "CameraConfig":
-        """SCAND Jackal: 1280x720, fx 640, fy 637, 0.40 m high, pitched 12.5 deg down (DESIGN.md)."""
+        """SCAND Jackal: 1280x720, fx 640, fy 637, 0.40 m high, pitched 12.5 deg down (ours: the
+        paper gives no calibration)."""
         return cls(640.0, 637.0, 640.0, 360.0, 1280, 720, 0.40, math.radians(12.5))
 
     @classmethod
     def scand_spot(cls) -> "CameraConfig":
-        """SCAND Spot: same intrinsics as the Jackal, 0.76 m high, level (DESIGN.md)."""
+        """SCAND Spot: same intrinsics as the Jackal, 0.76 m high, level (ours, as for the Jackal)."""
         return cls(640.0, 637.0, 640.0, 360.0, 1280, 720, 0.76, 0.0)
 
     @classmethod
@@ -138,15 +142,18 @@ def rollout_unicycle(action: jnp.ndarray, horizon_s: float = 3.0, dt: float = 0.
     they are exact and smooth as omega -> 0 (gradients included).
 
     Args:
-      action: (2,) (v m/s, omega rad/s).
+      action: (2,) float (v m/s, omega rad/s).
       horizon_s: duration (s, static).
       dt: step (s, static).
     Returns:
       (T+1, 3) float32 poses (x, y, theta) at t = 0, dt, ..., T*dt with T = round(horizon_s/dt).
     """
+    action = jnp.asarray(action)
+    chex.assert_shape(action, (2,))
+    chex.assert_type(action, float)
     steps = int(round(horizon_s / dt))
     t = jnp.arange(steps + 1, dtype=jnp.float32) * dt
-    action = jnp.asarray(action, jnp.float32)
+    action = action.astype(jnp.float32)
     v, w = action[0], action[1]
     theta = w * t
     # sin(wt)/w = t sinc(wt/pi); (1 - cos wt)/w = t sin(wt/2) sinc(wt/(2 pi)).
@@ -156,10 +163,13 @@ def rollout_unicycle(action: jnp.ndarray, horizon_s: float = 3.0, dt: float = 0.
 
 
 def rollout_from_pose(pose, action, horizon_s: float, dt: float) -> jnp.ndarray:
-    """Poses (T, 3) at t = dt, 2 dt, ..., T dt (T = round(horizon_s / dt)) holding `action` from
-    the world pose (x, y, theta): `rollout_unicycle` without its t = 0 row, moved to `pose`."""
+    """Poses (T, 3) at t = dt, 2 dt, ..., T dt (T = round(horizon_s / dt)) holding `action` (2,)
+    float from the world pose (3,) float (x, y, theta): `rollout_unicycle` without its t = 0 row, moved to `pose`."""
+    pose = jnp.asarray(pose)
+    chex.assert_shape(pose, (3,))
+    chex.assert_type(pose, float)
     local = rollout_unicycle(action, horizon_s, dt)[1:]
-    pose = jnp.asarray(pose, jnp.float32)
+    pose = pose.astype(jnp.float32)
     c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
     fwd, side = local[:, 0], local[:, 1]
     return jnp.stack([pose[0] + c * fwd - s * side, pose[1] + s * fwd + c * side, pose[2] + local[:, 2]], -1)
@@ -176,8 +186,10 @@ def project_ground(points, camera: CameraConfig):
       depth: (..., ) float32 camera depth Zc (m) along the optical axis; <= 0 behind the camera.
         Callers choose their own threshold (drawing drops points closer than a few cm).
     """
-    chex.assert_type(points, float)
+    points = jnp.asarray(points)
     chex.assert_axis_dimension(points, -1, 2)
+    chex.assert_type(points, float)
+    points = points.astype(jnp.float32)
     ground = jnp.concatenate([points, jnp.ones_like(points[..., :1])], axis=-1)
     # The third row of K @ [R|t] is the camera-frame depth, since K's third row is (0, 0, 1).
     uvw = ground @ ground_homography(camera).T
@@ -197,6 +209,7 @@ def project_trajectories(actions, camera: CameraConfig, *, horizon_s: float = 3.
     Returns:
       uv: (A, T+1, 2) float32 pixels; depth: (A, T+1) float32 camera depth (m), as `project_ground`.
     """
+    actions = jnp.asarray(actions)
     chex.assert_rank(actions, 2)
     chex.assert_axis_dimension(actions, -1, 2)
     chex.assert_type(actions, float)
@@ -311,7 +324,7 @@ def trajectory_mask(action, camera: CameraConfig, *, mask_hw=(32, 32), horizon_s
     """Binary image-space mask of the ground the robot would cover holding `action`.
 
     Args:
-      action: (2,) (v m/s, omega rad/s).
+      action: (2,) float (v m/s, omega rad/s).
       camera: the camera (static).
       mask_hw: mask size (static, default 32 x 32 from the paper's appendix).
       horizon_s: how long the action is held (s, default 3.0: the paper's 3-second trajectories).
@@ -320,13 +333,19 @@ def trajectory_mask(action, camera: CameraConfig, *, mask_hw=(32, 32), horizon_s
       (h, w) float32 in {0, 1}: cell (i, j) is 1 where the ground seen at the cell's centre lies
       in the corridor; cells at or above the horizon are 0.
     """
-    action = jnp.asarray(action, jnp.float32)
+    action = jnp.asarray(action)
+    chex.assert_shape(action, (2,))
+    chex.assert_type(action, float)
+    action = action.astype(jnp.float32)
     return _masks(action[None], camera, mask_hw, horizon_s, robot_width_m)[0]
 
 
 def trajectory_masks(actions, camera: CameraConfig, *, mask_hw=(32, 32), horizon_s: float = 3.0,
                      robot_width_m: float = 0.6) -> jnp.ndarray:
-    """Vectorised `trajectory_mask`: actions (..., 2) -> masks (..., h, w) float32."""
-    actions = jnp.asarray(actions, jnp.float32)
+    """Vectorised `trajectory_mask`: actions (..., 2) float -> masks (..., h, w) float32."""
+    actions = jnp.asarray(actions)
+    chex.assert_axis_dimension(actions, -1, 2)
+    chex.assert_type(actions, float)
+    actions = actions.astype(jnp.float32)
     masks = _masks(actions.reshape(-1, 2), camera, mask_hw, horizon_s, robot_width_m)
     return masks.reshape(actions.shape[:-1] + tuple(mask_hw))

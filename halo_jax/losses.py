@@ -1,13 +1,16 @@
 """Reward-model losses: Plackett-Luce (Eq. 5) and the appendix's three regularisers.
 
 Every loss takes the action axis last and maps over any leading batch axes. `halo_loss`
-combines them and returns `(loss, info)` with scalar, namespaced info.
+combines them and returns `(loss, info)` with scalar, namespaced info. Each loss checks ranks
+and dtypes with chex at trace time (free under jit): rewards, actions and targets float (any
+width, computed in float32), rankings int; no other kind is cast.
 """
 
 from __future__ import annotations
 
 import dataclasses
 
+import chex
 import jax
 import jax.numpy as jnp
 
@@ -50,13 +53,16 @@ def plackett_luce_loss(rewards, ranking) -> jnp.ndarray:
     and beyond, and for n = 25 far cheaper to compile than `lax.cumlogsumexp`.
 
     Args:
-      rewards: (..., n) predicted rewards theta.
+      rewards: (..., n) float predicted rewards theta.
       ranking: (..., n) int permutation sigma (best first).
     Returns:
       (...) float32 losses.
     """
-    rewards = jnp.asarray(rewards, jnp.float32)
-    ranked = jnp.take_along_axis(rewards, jnp.asarray(ranking, jnp.int32), axis=-1)
+    rewards, ranking = jnp.asarray(rewards), jnp.asarray(ranking)
+    chex.assert_rank(rewards, {1, 2, 3})
+    chex.assert_equal_shape([rewards, ranking])
+    chex.assert_type([rewards, ranking], [float, int])
+    ranked = jnp.take_along_axis(rewards.astype(jnp.float32), ranking.astype(jnp.int32), axis=-1)
     n = ranked.shape[-1]
     suffix_mask = jnp.arange(n)[None, :] >= jnp.arange(n)[:, None]  # (i, j): j >= i
     suffix = jax.nn.logsumexp(ranked[..., None, :], axis=-1, where=suffix_mask)
@@ -77,13 +83,17 @@ def diversity_loss(rewards, actions, c: float = 0.5) -> jnp.ndarray:
     mean over pairs i < j of max(0, ||a_i - a_j|| - |r_i - r_j| / c) + max(0, c |r_i - r_j| - ||a_i - a_j||).
 
     Args:
-      rewards: (..., n); actions: (..., n, 2); c: proportionality constant.
+      rewards: (..., n) float; actions: (..., n, 2) float; c: proportionality constant.
     Returns:
       (...) float32.
     """
-    rewards = jnp.asarray(rewards, jnp.float32)
+    rewards, actions = jnp.asarray(rewards), jnp.asarray(actions)
+    chex.assert_rank(rewards, {1, 2, 3})
+    chex.assert_shape(actions, (*rewards.shape, 2))
+    chex.assert_type([rewards, actions], float)
+    rewards = rewards.astype(jnp.float32)
     n = rewards.shape[-1]
-    da = _pairwise(jnp.asarray(actions, jnp.float32))
+    da = _pairwise(actions.astype(jnp.float32))
     dr = jnp.abs(rewards[..., :, None] - rewards[..., None, :])
     hinge = jax.nn.relu(da - dr / c) + jax.nn.relu(c * dr - da)
     upper = jnp.triu(jnp.ones((n, n), bool), k=1)
@@ -91,8 +101,13 @@ def diversity_loss(rewards, actions, c: float = 0.5) -> jnp.ndarray:
 
 
 def focal_loss(rewards, targets, gamma: float = 2.0) -> jnp.ndarray:
-    """Focal regression: mean over actions of (r_hat - r)^2 |r_hat - r|^gamma. Returns (...)."""
-    err = jnp.asarray(rewards, jnp.float32) - jnp.asarray(targets, jnp.float32)
+    """Focal regression: mean over actions of (r_hat - r)^2 |r_hat - r|^gamma: (..., n) float
+    rewards and targets -> (...)."""
+    rewards, targets = jnp.asarray(rewards), jnp.asarray(targets)
+    chex.assert_rank(rewards, {1, 2, 3})
+    chex.assert_equal_shape([rewards, targets])
+    chex.assert_type([rewards, targets], float)
+    err = rewards.astype(jnp.float32) - targets.astype(jnp.float32)
     abs_err = jnp.abs(err)
     # |e|^gamma with a safe gradient at e = 0 for any gamma >= 0.
     powered = jnp.where(abs_err > 0, jnp.power(jnp.where(abs_err > 0, abs_err, 1.0), gamma), 0.0)
@@ -100,8 +115,12 @@ def focal_loss(rewards, targets, gamma: float = 2.0) -> jnp.ndarray:
 
 
 def l2_loss(rewards) -> jnp.ndarray:
-    """||r_hat||_2^2 over the action axis (appendix); the batch mean is taken by `halo_loss`."""
-    return jnp.sum(jnp.asarray(rewards, jnp.float32) ** 2, axis=-1)
+    """||r_hat||_2^2 over the action axis (appendix): (..., n) float -> (...); the batch mean is
+    taken by `halo_loss`."""
+    rewards = jnp.asarray(rewards)
+    chex.assert_rank(rewards, {1, 2, 3})
+    chex.assert_type(rewards, float)
+    return jnp.sum(rewards.astype(jnp.float32) ** 2, axis=-1)
 
 
 def halo_loss(rewards, actions, ranking, targets, weights: LossWeights = LossWeights(),

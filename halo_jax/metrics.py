@@ -2,11 +2,13 @@
 
 Trajectory arrays may be padded to a fixed length by repeating their last point: that changes
 neither the discrete Frechet distance nor the path length, so batched trials of different
-durations can share one shape.
+durations can share one shape. Public functions check ranks and dtypes with chex at trace time
+(free under jit): points and rewards float, rankings int, outcomes bool; no other kind is cast.
 """
 
 from __future__ import annotations
 
+import chex
 import jax
 import jax.numpy as jnp
 
@@ -18,6 +20,15 @@ __all__ = [
     "top1_accuracy",
     "kendall_tau",
 ]
+
+
+def _scores_and_ranking(rewards, ranking):
+    """(..., n) float rewards and (..., n) int ranking, checked; as float32 and int32."""
+    rewards, ranking = jnp.asarray(rewards), jnp.asarray(ranking)
+    chex.assert_rank(rewards, {1, 2, 3})
+    chex.assert_equal_shape([rewards, ranking])
+    chex.assert_type([rewards, ranking], [float, int])
+    return rewards.astype(jnp.float32), ranking.astype(jnp.int32)
 
 
 def _compose_clips(f, g):
@@ -35,12 +46,16 @@ def discrete_frechet(p, q) -> jnp.ndarray:
     maps compose associatively, so each row is one `associative_scan` instead of a loop over j.
 
     Args:
-      p: (n, 2) points; q: (m, 2) points (n != m allowed).
+      p: (n, 2) float points; q: (m, 2) float points (n != m allowed).
     Returns:
       scalar float32 distance (same units as the points).
     """
-    p = jnp.asarray(p, jnp.float32)
-    q = jnp.asarray(q, jnp.float32)
+    p, q = jnp.asarray(p), jnp.asarray(q)
+    chex.assert_rank([p, q], 2)
+    chex.assert_axis_dimension(p, 1, 2)
+    chex.assert_axis_dimension(q, 1, 2)
+    chex.assert_type([p, q], float)
+    p, q = p.astype(jnp.float32), q.astype(jnp.float32)
     d = jnp.sqrt(jnp.sum((p[:, None, :] - q[None, :, :]) ** 2, axis=-1))  # (n, m)
     first = jax.lax.cummax(d[0])
 
@@ -58,8 +73,12 @@ def discrete_frechet(p, q) -> jnp.ndarray:
 
 
 def path_length(traj) -> jnp.ndarray:
-    """Length of a polyline (..., T, 2) -> (...)."""
-    traj = jnp.asarray(traj, jnp.float32)
+    """Length of a float polyline (..., T, 2) -> (...) (up to two leading axes)."""
+    traj = jnp.asarray(traj)
+    chex.assert_rank(traj, {2, 3, 4})
+    chex.assert_axis_dimension(traj, -1, 2)
+    chex.assert_type(traj, float)
+    traj = traj.astype(jnp.float32)
     return jnp.sum(jnp.linalg.norm(jnp.diff(traj, axis=-2), axis=-1), axis=-1)
 
 
@@ -70,15 +89,21 @@ def normalized_trajectory_length(actual, expert) -> jnp.ndarray:
 
 def success_rate(reached, collided=None) -> jnp.ndarray:
     """Fraction of trials that reached the goal without a collision: (N,) bools -> scalar."""
-    ok = jnp.asarray(reached, bool)
+    ok = jnp.asarray(reached)
+    chex.assert_rank(ok, 1)
+    chex.assert_type(ok, bool)
     if collided is not None:
-        ok = ok & ~jnp.asarray(collided, bool)
+        collided = jnp.asarray(collided)
+        chex.assert_equal_shape([ok, collided])
+        chex.assert_type(collided, bool)
+        ok = ok & ~collided
     return jnp.mean(ok.astype(jnp.float32))
 
 
 def top1_accuracy(rewards, ranking) -> jnp.ndarray:
-    """Mean of [argmax reward == ranking[..., 0]] over the batch: (..., n), (..., n) -> scalar."""
-    hit = jnp.argmax(rewards, axis=-1) == jnp.asarray(ranking)[..., 0]
+    """Mean of [argmax reward == ranking[..., 0]] over the batch: (..., n) float, (..., n) int -> scalar."""
+    rewards, ranking = _scores_and_ranking(rewards, ranking)
+    hit = jnp.argmax(rewards, axis=-1) == ranking[..., 0]
     return jnp.mean(hit.astype(jnp.float32))
 
 
@@ -89,12 +114,11 @@ def kendall_tau(rewards, ranking) -> jnp.ndarray:
     ranking). Ties in the prediction count 0.
 
     Args:
-      rewards: (..., n); ranking: (..., n) int permutation.
+      rewards: (..., n) float; ranking: (..., n) int permutation.
     Returns:
       (...) float32 in [-1, 1].
     """
-    rewards = jnp.asarray(rewards, jnp.float32)
-    ranking = jnp.asarray(ranking, jnp.int32)
+    rewards, ranking = _scores_and_ranking(rewards, ranking)
     n = rewards.shape[-1]
     positions = jnp.argsort(ranking, axis=-1)  # position of item i in the ranking
     target = -positions.astype(jnp.float32)

@@ -3,11 +3,14 @@
 The paper (Sec. 4.2) turns five yes/no answers about a frame into a ranking of a 5 x 5 grid of
 actions around the reference action (v*, omega*). Answers are ordered
 [left, right, decelerate, accelerate] (+ danger, passed separately); omega > 0 is a left turn.
-Nothing here imports the rest of the package.
+Nothing here imports the rest of the package. Public functions check their inputs' ranks and
+dtypes with chex at trace time (free under jit): actions and references float (any width,
+computed in float32), answers and danger bool; an input of another kind is refused, not cast.
 """
 
 from __future__ import annotations
 
+import chex
 import jax
 import jax.numpy as jnp
 
@@ -28,8 +31,8 @@ __all__ = [
 
 LEFT, RIGHT, DECELERATE, ACCELERATE, DANGER = range(5)
 
-# Defaults (DESIGN.md): the paper gives n_v = n_w = 5 and the 95% rule; the resolutions and
-# the flat temperature are ours.
+# Defaults: the paper gives n_v = n_w = 5 and the 95% rule; the resolutions and the flat
+# temperature are ours.
 FLAT_TEMPERATURE = 1.0  # in grid steps
 DISALLOWED_MASS = 0.05  # the paper's "at most 5%"
 _BISECTION_STEPS = 60
@@ -40,12 +43,30 @@ _MIN_LOG_TAU = -12.0  # tau >= 6e-6 grid steps: exp(-d/tau) underflows to 0 long
 SAME_AS_REFERENCE_STEPS = 1e-3
 
 
+def _float(x, shape) -> jnp.ndarray:
+    """`x` as float32 after checking its shape (None = any size) and that it is a float."""
+    x = jnp.asarray(x)
+    chex.assert_shape(x, shape)
+    chex.assert_type(x, float)
+    return x.astype(jnp.float32)
+
+
+def _answers(answers) -> jnp.ndarray:
+    """(>= 4,) bool answers [left, right, decelerate, accelerate, ...], checked."""
+    answers = jnp.asarray(answers)
+    chex.assert_rank(answers, 1)
+    chex.assert_type(answers, bool)
+    if answers.shape[0] < 4:
+        raise AssertionError(f"answers: expected at least 4 entries, got shape {answers.shape}")
+    return answers
+
+
 def action_grid(reference, *, n_v: int = 5, n_w: int = 5, v_res: float = 0.3, w_res: float = 0.24,
                 v_lim=(0.0, 2.0), w_lim=(-1.5, 1.5)) -> jnp.ndarray:
     """Local action set around the reference.
 
     Args:
-      reference: (2,) (v*, omega*).
+      reference: (2,) float (v*, omega*).
       n_v, n_w: odd grid sizes (static; default 5 x 5 from the paper).
       v_res, w_res: step per axis (m/s, rad/s; defaults ours: 0.3, 0.24).
       v_lim, w_lim: robot limits the grid is clipped to.
@@ -54,7 +75,7 @@ def action_grid(reference, *, n_v: int = 5, n_w: int = 5, v_res: float = 0.3, w_
       axis, clipped; the reference sits at index (n_v * n_w) // 2 (12 for 5 x 5). Clipping can
       produce duplicate actions near the limits.
     """
-    reference = jnp.asarray(reference, jnp.float32)
+    reference = _float(reference, (2,))
     kv = jnp.arange(n_v, dtype=jnp.float32) - (n_v - 1) / 2
     kw = jnp.arange(n_w, dtype=jnp.float32) - (n_w - 1) / 2
     vs = jnp.clip(reference[0] + kv * v_res, v_lim[0], v_lim[1])
@@ -75,13 +96,17 @@ def sharp_temperature(dist, dis_mask, allowed_weights, *, flat: float = FLAT_TEM
     """Largest temperature <= `flat` giving the disallowed actions of one axis <= `max_mass`.
 
     Args:
-      dist: (n,) distances to the reference along the axis, in grid steps (>= 0).
+      dist: (n,) float distances to the reference along the axis, in grid steps (>= 0).
       dis_mask: (n,) bool, True for actions on a disallowed side.
-      allowed_weights: (n,) unnormalised weights of the other actions (0 where disallowed).
+      allowed_weights: (n,) float unnormalised weights of the other actions (0 where disallowed).
     Returns:
       scalar temperature (grid steps). Solved by bisection in log space: the disallowed mass
       rises monotonically with the temperature.
     """
+    dist, dis_mask, allowed_weights = jnp.asarray(dist), jnp.asarray(dis_mask), jnp.asarray(allowed_weights)
+    chex.assert_rank(dist, 1)
+    chex.assert_equal_shape([dist, dis_mask, allowed_weights])
+    chex.assert_type([dist, dis_mask, allowed_weights], [float, bool, float])
     allow = jnp.sum(allowed_weights)
 
     def body(_, lohi):
@@ -110,9 +135,9 @@ def _axis_energy(values, ref, res, allow_below, allow_above, flat, max_mass):
 
 def _energies(actions, reference, answers, v_res, w_res, flat, max_mass):
     """(n,) energies E with P proportional to exp(-E); separable: E = E_v + E_omega."""
-    actions = jnp.asarray(actions, jnp.float32)
-    reference = jnp.asarray(reference, jnp.float32)
-    answers = jnp.asarray(answers).astype(bool)
+    actions = _float(actions, (None, 2))
+    reference = _float(reference, (2,))
+    answers = _answers(answers)
     left, right, dec, acc = answers[LEFT], answers[RIGHT], answers[DECELERATE], answers[ACCELERATE]
     ev = _axis_energy(actions[:, 0], reference[0], v_res, dec, acc, flat, max_mass)
     ew = _axis_energy(actions[:, 1], reference[1], w_res, right, left, flat, max_mass)
@@ -130,8 +155,8 @@ def boltzmann_probabilities(actions, reference, answers, *, v_res: float = 0.3, 
     actions of that axis hold at most `disallowed_mass` of the axis' mass (the 95% rule).
 
     Args:
-      actions: (n, 2) candidate actions (normally `action_grid(reference)`).
-      reference: (2,) (v*, omega*).
+      actions: (n, 2) float candidate actions (normally `action_grid(reference)`).
+      reference: (2,) float (v*, omega*).
       answers: (4,) bool [left, right, decelerate, accelerate] (extra entries are ignored).
     Returns:
       (n,) float32 probabilities summing to 1.
@@ -149,8 +174,12 @@ def scene_scale(answers, danger) -> jnp.ndarray:
     Returns:
       scalar float32.
     """
-    count = 1.0 + jnp.sum(jnp.asarray(answers)[:4].astype(jnp.float32))
-    return jnp.where(jnp.asarray(danger).astype(bool), -1.0 / count, count)
+    answers = _answers(answers)
+    danger = jnp.asarray(danger)
+    chex.assert_rank(danger, 0)
+    chex.assert_type(danger, bool)
+    count = 1.0 + jnp.sum(answers[:4].astype(jnp.float32))
+    return jnp.where(danger, -1.0 / count, count)
 
 
 def preference_scores(actions, reference, answers, danger, **kwargs) -> jnp.ndarray:
@@ -160,9 +189,9 @@ def preference_scores(actions, reference, answers, danger, **kwargs) -> jnp.ndar
 
 def reference_index(actions, reference) -> jnp.ndarray:
     """Index of the action equal (closest) to the reference; ties go to the grid centre n // 2."""
-    actions = jnp.asarray(actions, jnp.float32)
+    actions = _float(actions, (None, 2))
     n = actions.shape[0]
-    d = jnp.sum((actions - jnp.asarray(reference, jnp.float32)) ** 2, axis=-1)
+    d = jnp.sum((actions - _float(reference, (2,))) ** 2, axis=-1)
     centre_dist = jnp.abs(jnp.arange(n) - n // 2).astype(jnp.float32)
     is_min = d <= jnp.min(d)
     return jnp.argmin(jnp.where(is_min, centre_dist, jnp.inf)).astype(jnp.int32)
@@ -180,7 +209,7 @@ def preference_ranking(actions, reference, answers, danger=False, *, v_res: floa
     floating-point path, and the tie goes to the lower index.
 
     Args:
-      actions: (n, 2); reference: (2,); answers: (4,) bool; danger: scalar bool (unused for the
+      actions: (n, 2) float; reference: (2,) float; answers: (4,) bool; danger: scalar bool (unused for the
       order, kept so that the signature matches `preference_scores`).
     Returns:
       (n,) int32 permutation with sigma[0] = the reference's index.

@@ -272,3 +272,18 @@ def test_project_trajectories_is_the_arc_projected():
     np.testing.assert_allclose(np.asarray(dj).reshape(-1), ref_depth, rtol=1e-5, atol=1e-5)
     ok = ref_depth > 0.1
     np.testing.assert_allclose(np.asarray(uvj).reshape(-1, 2)[ok], ref[ok], rtol=1e-4, atol=1e-2)
+
+
+@pytest.mark.parametrize("call,match", [
+    (lambda: rollout_unicycle(jnp.array([1, 0])), "float"),                   # int action
+    (lambda: rollout_unicycle(jnp.array([[1.0, 0.0]])), "shape"),
+    (lambda: rollout_from_pose(jnp.zeros(2), jnp.array([1.0, 0.0]), 1.0, 0.5), "shape"),
+    (lambda: trajectory_mask(jnp.array([1.0, 0.0, 0.0]), JACKAL), "shape"),
+    (lambda: trajectory_masks(jnp.zeros((4, 3)), JACKAL), "2"),
+    (lambda: trajectory_masks(jnp.zeros((4, 2), jnp.int32), JACKAL), "float"),
+    (lambda: project_ground(jnp.zeros((3, 2), bool), JACKAL), "float"),
+    (lambda: project_trajectories(jnp.zeros(2), JACKAL), "rank"),
+])
+def test_wrong_rank_or_dtype_is_refused(call, match):
+    with pytest.raises(AssertionError, match=match):
+        call()

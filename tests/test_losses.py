@@ -126,3 +126,29 @@ def test_halo_loss_total_and_traced_weights():
                                           + 0.05 * info["loss/focal"]), rel=1e-5)
     grads = jax.grad(lambda x: halo_loss(x, a, s, t)[0])(jnp.asarray(r) * 1e3)
     assert np.all(np.isfinite(np.asarray(grads)))
+
+
+_R = jnp.array([[0.5, -1.0, 2.0]])
+_K = jnp.array([[2, 0, 1]])
+
+
+@pytest.mark.parametrize("call,match", [
+    (lambda: plackett_luce_loss(_R, _K.astype(jnp.float32)), "int"),          # a float ranking
+    (lambda: plackett_luce_loss(_R.astype(jnp.int32), _K), "float"),          # int rewards
+    (lambda: plackett_luce_loss(_R, _K[0]), "shape"),
+    (lambda: plackett_luce_loss(jnp.float32(1.0), jnp.int32(0)), "rank"),
+    (lambda: diversity_loss(_R, jnp.zeros((1, 3, 3))), "shape"),
+    (lambda: diversity_loss(_R, jnp.zeros((1, 3, 2), jnp.int32)), "float"),
+    (lambda: focal_loss(_R, jnp.zeros((1, 4))), "shape"),
+    (lambda: focal_loss(_R, jnp.zeros((1, 3), bool)), "float"),
+    (lambda: l2_loss(_K), "float"),
+])
+def test_wrong_rank_or_dtype_is_refused(call, match):
+    with pytest.raises(AssertionError, match=match):
+        call()
+
+
+def test_float16_rewards_are_accepted_and_computed_in_float32():
+    got = plackett_luce_loss(_R.astype(jnp.float16), _K)
+    assert got.dtype == jnp.float32
+    np.testing.assert_allclose(got, plackett_luce_loss(_R, _K), rtol=1e-3)

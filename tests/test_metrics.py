@@ -113,3 +113,23 @@ def test_ranking_metrics():
     # One adjacent swap out of 6 pairs: (5 - 1) / 6.
     assert float(kendall_tau(np.array([3.0, 1.0, 2.0, 0.0]), np.array([0, 1, 2, 3]))) == pytest.approx(4 / 6)
 
+
+
+_P = jnp.array([[0.0, 0.0], [1.0, 0.0]])
+
+
+@pytest.mark.parametrize("call,match", [
+    (lambda: discrete_frechet(_P.astype(jnp.int32), _P), "float"),
+    (lambda: discrete_frechet(_P[None], _P), "rank"),
+    (lambda: discrete_frechet(_P, jnp.zeros((2, 3))), "2"),
+    (lambda: path_length(jnp.array([[0, 0], [3, 4]])), "float"),              # int points
+    (lambda: path_length(jnp.zeros(4)), "rank"),
+    (lambda: success_rate(jnp.array([1, 0])), "bool"),                         # int outcomes
+    (lambda: success_rate(jnp.array([True, False]), jnp.array([True])), "shape"),
+    (lambda: top1_accuracy(jnp.array([[1.0, 2.0]]), jnp.array([[0.0, 1.0]])), "int"),  # float ranking
+    (lambda: kendall_tau(jnp.array([1.0, 2.0, 3.0]), jnp.array([0, 1])), "shape"),
+    (lambda: kendall_tau(jnp.array([1, 2]), jnp.array([0, 1])), "float"),     # int rewards
+])
+def test_wrong_rank_or_dtype_is_refused(call, match):
+    with pytest.raises(AssertionError, match=match):
+        call()

@@ -191,3 +191,32 @@ def test_no_retrace():
 
     for i in range(3):
         f(jnp.array([1.0, 0.1 * i]), jnp.array([i % 2, 1, 0, 1], bool), jnp.array(i == 1))
+
+
+_REF = jnp.array([1.0, 0.0])
+_GRID = action_grid(_REF)
+_ANS = jnp.ones(4, bool)
+
+
+@pytest.mark.parametrize("call,match", [
+    (lambda: action_grid(jnp.array([1, 0])), "float"),                       # an int reference
+    (lambda: action_grid(jnp.array([1.0, 0.0, 0.0])), "shape"),              # wrong length
+    (lambda: boltzmann_probabilities(_GRID[None], _REF, _ANS), "shape"),     # a batch axis too many
+    (lambda: boltzmann_probabilities(_GRID, _REF, jnp.ones(4, jnp.int32)), "bool"),  # int answers
+    (lambda: boltzmann_probabilities(_GRID, _REF, jnp.ones(3, bool)), "4 entries"),
+    (lambda: scene_scale(_ANS, jnp.array([True])), "rank"),                  # danger not a scalar
+    (lambda: scene_scale(_ANS, 1), "bool"),                                  # danger as an int
+    (lambda: preference_ranking(_GRID.astype(jnp.int32), _REF, _ANS), "float"),
+    (lambda: reference_index(_GRID, jnp.array([1.0])), "shape"),
+])
+def test_wrong_rank_or_dtype_is_refused(call, match):
+    with pytest.raises(AssertionError, match=match):
+        call()
+
+
+def test_checks_are_free_under_jit():
+    # The checks run at trace time only: the jitted program is the same with or without them.
+    f = jax.jit(lambda r, a: preference_ranking(action_grid(r), r, a))
+    np.testing.assert_array_equal(np.asarray(f(_REF, _ANS)), np.asarray(preference_ranking(_GRID, _REF, _ANS)))
+    text = jax.make_jaxpr(lambda r, a: preference_ranking(action_grid(r), r, a))(_REF, _ANS).pretty_print()
+    assert "assert" not in text and "callback" not in text
