@@ -83,7 +83,7 @@ def bags(tmp_path_factory):
 @pytest.mark.parametrize("robot", ["jackal", "spot"])
 @pytest.mark.parametrize("ros", [1, 2])
 def test_extraction_recovers_known_drive(bags, tmp_path, robot, ros):
-    """The issue's done-when: (v, omega) within 0.05 m/s and 0.02 rad/s, for all four bags."""
+    """The extraction's accuracy requirement: (v, omega) within 0.05 m/s and 0.02 rad/s, for all four bags."""
     res = extract_bag(bags[robot, ros], tmp_path)
     drive = scand_like_drive()
     assert res.status == "done" and res.robot == robot  # auto: from the bag's name

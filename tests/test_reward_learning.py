@@ -1,4 +1,4 @@
-"""The issue's learning test: on a small synthetic preference set whose features encode which
+"""The learning test: on a small synthetic preference set whose features encode which
 side is free, validation top-1 rises above 0.8 (chance 1/25 = 0.04) and Kendall tau rises.
 
 The data (`reward_fixtures.free_side_frames`): each frame's reference goes right, straight or

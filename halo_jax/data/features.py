@@ -8,7 +8,7 @@ Computed once per episode (`halo-jax features`), so that every later stage is en
                        "dtype": "float16", "complete": true, "weights_file": ..., "weights_sha256": ...,
                        "transform": {...}, "num_frames": T}
 
-Each frame goes through DINOv2's evaluation transform (authors' code:
+Each frame goes through DINOv2's evaluation transform (it follows
 `dinov2/data/transforms.py: make_classification_eval_transform`): resize the short side to 256
 (bicubic, with PIL's antialiasing, as torchvision's `Resize(256)` on a PIL image; long side
 `int(256 * long / short)`), then centre-crop 224 x 224 (offsets `round((size - 224) / 2)`), then
@@ -43,12 +43,12 @@ DTYPE = "float16"
 
 @dataclasses.dataclass(frozen=True)
 class EvalTransform:
-    """DINOv2's evaluation transform (authors' code: make_classification_eval_transform)."""
+    """DINOv2's evaluation transform (follows its make_classification_eval_transform)."""
 
     resize_short: int = 256
-    """short side after the bicubic resize, pixels (authors' code: resize_size=256)."""
+    """short side after the bicubic resize, pixels (DINOv2's eval transform: resize_size=256)."""
     crop: int = 224
-    """side of the centre crop fed to the encoder, pixels (authors' code: crop_size=224)."""
+    """side of the centre crop fed to the encoder, pixels (DINOv2's eval transform: crop_size=224)."""
 
     def geometry(self, height: int, width: int) -> dict:
         """Sizes and offsets for an (height, width) image: resized_hw, crop_top, crop_left."""

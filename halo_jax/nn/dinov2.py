@@ -47,7 +47,7 @@ import numpy as np
 
 from halo_jax.errors import InputError
 
-# ImageNet statistics, as in DINOv2's eval transform (authors' code: dinov2/data/transforms.py).
+# ImageNet statistics, as in DINOv2's eval transform (as DINOv2's `dinov2/data/transforms.py` defines them).
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -58,7 +58,7 @@ OFFICIAL_INTERPOLATE_OFFSET = 0.1
 
 @dataclasses.dataclass(frozen=True)
 class Dinov2Config:
-    """Shape of a DINOv2 ViT/14 (all fields from the authors' code unless noted)."""
+    """Shape of a DINOv2 ViT/14 (all fields follow DINOv2's published ViT/14 models unless noted)."""
 
     name: str = "vits14"
     """architecture name used in encoder names (`dinov2_<name>`)."""
@@ -185,8 +185,8 @@ def apply_dinov2(params, images, *, config: Dinov2Config):
 def init_params(config: Dinov2Config, seed: int = 0) -> dict:
     """Random parameters in our tree layout (benchmarks and tests; not a trained model).
 
-    The authors' initialisation, leaf by leaf, drawn on the host with NumPy (tracing Flax's
-    `init`, or eager `jax.random`, costs 13-20 s for ViT-S on 2 CPU cores): weights
+    DINOv2's initialisation scheme, leaf by leaf, drawn on the host with NumPy (tracing Flax's
+    `init`, or eager `jax.random`, is far slower; docs/encoder.md gives the times): weights
     N(0, 0.02) clipped at 2 sigma, biases 0, LayerNorm scale 1, LayerScale 1e-5, CLS
     N(0, 1e-6), positional N(0, 0.02).
     """

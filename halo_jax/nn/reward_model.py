@@ -28,7 +28,7 @@ __all__ = ["RewardModelConfig", "ActionGridConfig", "RewardModel", "MaskCNN", "a
 
 @dataclasses.dataclass(frozen=True)
 class ActionGridConfig:
-    """The candidate action grid around a reference (DESIGN.md; `halo_jax.preferences.action_grid`).
+    """The candidate action grid around a reference (ours; `halo_jax.preferences.action_grid`).
 
     Attributes:
       n_v, n_w: grid points per axis (paper: 5 x 5).
@@ -79,12 +79,12 @@ class RewardModelConfig:
       d_model: width inside the Transformer and of the aggregated feature f (paper: 384 = d_e;
         when it differs from `feature_dim` a linear projection is added — tests use that to shrink
         the model; the real model has none).
-      num_layers: N_sa, self-attention layers on the patch tokens (paper/DESIGN.md: 2).
-      num_heads: h, attention heads (paper/DESIGN.md: 6, head width 64).
+      num_layers: N_sa, self-attention layers on the patch tokens (paper: 2).
+      num_heads: h, attention heads (paper: 6, head width 64).
       mlp_dim: hidden width of each Transformer layer's MLP (ours: 4 x 384 = 1536, the ViT-S ratio).
       transformer_dropout: dropout after attention and in the Transformer MLP (ours: 0.1, the
-        default of PyTorch's TransformerEncoderLayer the authors build on).
-      head_hidden: hidden widths of the reward head (paper/DESIGN.md: 384 -> 256 -> 256 -> 1).
+        default of PyTorch's TransformerEncoderLayer).
+      head_hidden: hidden widths of the reward head (paper: 384 -> 256 -> 256 -> 1).
       head_dropout: dropout in the head MLP (paper: "dropout rate for MLPs 0.1").
       mask_hw: trajectory-mask resolution (paper: 32 x 32); the CNN halves it once, so it must be
         twice the patch grid (32 -> 16 x 16 = 256 weights).
@@ -92,8 +92,8 @@ class RewardModelConfig:
       agg_eps: epsilon of the weighted average f = Σ W F / (Σ W + ε) (ours: 1e-6).
       camera: camera preset the features were recorded with ('jackal' or 'spot'; ours: 'jackal').
       image_size: side of the encoder's centre crop in pixels (paper: 224).
-      resize_short: short side the frame is resized to before that crop, pixels (authors' code:
-        DINOv2's eval transform resizes to 256, as `halo_jax.data.features.EvalTransform` does).
+      resize_short: short side the frame is resized to before that crop, pixels (follows
+        DINOv2's eval transform, which resizes to 256, as `halo_jax.data.features.EvalTransform` does).
       horizon_s: how long each candidate action is held for its mask (s; paper: 3).
       robot_width_m: corridor width of the mask (m; ours: 0.6, as in geometry.trajectory_mask).
       encoder: name of the encoder whose features the model reads (ours: 'dinov2_vits14'); the
@@ -151,9 +151,8 @@ def train_bytes_per_frame(config: RewardModelConfig, n_actions: int) -> int:
     Per Transformer layer N (10 d + 2 m) + 2 H N^2 floats (the saved inputs of LayerNorms,
     qkv, attention logits and probabilities, projections and the MLP), the f32 copy of the
     input features, and 17 floats per mask pixel per action (the mask CNN's activations and
-    their block-Toeplitz operands), times 1.3 for XLA's transients. Within 10% of XLA:CPU's
-    `memory_analysis()` temp size per frame for the paper's and the demo's reward-model steps
-    and within a factor of 2 for the IQL critics (tests check a factor of 2). The gradient
+    their block-Toeplitz operands), times 1.3 for XLA's transients. Checked against XLA:CPU's `memory_analysis()` temp size
+    per frame (the agreement is in docs/reward.md; tests check a factor of 2). The gradient
     chunking of `halo_jax.microbatch` sizes its chunks from it.
     """
     n, d, m, h = config.num_patches, config.d_model, config.mlp_dim, config.num_heads

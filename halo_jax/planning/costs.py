@@ -90,7 +90,7 @@ class CostConfig:
         so a 2 m/s path is sampled every 0.2 m, less than a Jackal's width).
       obstacle_scale_m: length scale of exp(scale / clearance) - 1 (m; default 0.35: ours,
         tuned in closed loop so the DWA passes a disc straight ahead with 0.1-0.3 m to spare).
-      collision_cost: c_obs of a colliding candidate (default +inf: the issue's "a collision is
+      collision_cost: c_obs of a colliding candidate (default +inf: ours, "a collision is
         infinite cost"; the RL relabelling may set a finite penalty so targets stay finite).
     """
 
@@ -176,8 +176,8 @@ def corridor_clearance(paths_xy, points, valid, half_width_m: float) -> jnp.ndar
 
     All (A, T, B) sample-to-point distances are formed, as squared distances expanded to
     |p|^2 - 2 p.q + |q|^2 so that the A*T x B cross term is one (A*T, 3) x (3, B) matmul
-    followed by a min over B (on the 2-core CPU 1.2-2x faster than the broadcast difference,
-    and small enough that XLA does not split it across threads; docs/planning.md). In float32
+    followed by a min over B (faster on CPU than the broadcast difference, and small enough
+    that XLA does not split it across threads; the times are in docs/planning.md). In float32
     the expansion is off by ~1e-5 m at 10 m ranges, far below the scan's own noise.
 
     Args:

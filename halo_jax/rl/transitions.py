@@ -14,7 +14,7 @@ Every frame t < T-1 of an episode yields one transition (s_t, a_t, r_t, s_t+1, d
     halo = -(w_goal d_goal + w_head theta_err) + lambda_halo R_HALO(s, a)
     her  = hand_engineered_reward(a, goal, the frame's LiDAR scan, a_prev)
   with d_goal / theta_err of the action's exact-arc rollout (`halo_jax.planning.costs`).
-* grid augmentation (optional; the authors' code stores all 25 grid actions per frame): each
+* grid augmentation (optional, ours; off by default): each
   frame also carries its whole action grid (reference = recorded action at index 12) and each
   grid action's reward; s_t+1 is the recorded next frame for all of them.
 
@@ -57,7 +57,7 @@ class TransitionConfig:
       robot: robot preset whose limits normalise the actions ('jackal', 'spot', 'husky'; ours:
         'jackal', SCAND's wheeled robot).
       goal_distance_mean_m, goal_distance_std_m: hindsight goal distance ~ N(mean, std) of path
-        ahead (m; issue: 10 +- 5).
+        ahead (m; ours: 10 +- 5).
       goal_distance_min_m: lower truncation of that distance (m; ours: 1.0).
       hold_frames: (min, max) frames a goal is held, sampled uniformly (ours: 10..50, 2-10 s at
         SCAND's 5 Hz frames).

@@ -25,7 +25,7 @@ class LidarConfig:
     """LiDAR settings.
 
     Attributes:
-      beams: number of beams over the full circle (default 360: the issue's default).
+      beams: number of beams over the full circle (default 360: ours, one beam per degree).
       height_m: scan-plane height above the ground (m; default 0.35: ours, about a Jackal's
         top-mounted Velodyne's lowest useful ring).
       x_m: sensor offset ahead of the robot origin (m; default 0.0: ours).

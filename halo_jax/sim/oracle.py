@@ -11,7 +11,7 @@ For frame t with the recorded reference action (v*, omega*) and the world as it 
 the arc does not run onto forbidden terrain (road, by default) unless the robot already is on
 it, the way a person judges from the image. A step beyond the robot's limits is not allowed
 (at v_max the robot cannot accelerate). The grid steps are the preference grid's
-(`halo_jax.preferences.action_grid` defaults, DESIGN.md): v_res 0.3 m/s, w_res 0.24 rad/s.
+(`halo_jax.preferences.action_grid` defaults, ours): v_res 0.3 m/s, w_res 0.24 rad/s.
 Danger frames get a corrective reference action: reduced speed and a sharp turn to the freer side.
 
 Like a person advancing through frames, the oracle keeps its previous answers until the scene
@@ -44,9 +44,9 @@ class OracleConfig:
 
     Attributes:
       horizon_s: arc length in time (s; default 3.0: the paper's 3-second trajectories).
-      danger_s: danger when the recorded action collides within this (s; default 1.5: the issue).
+      danger_s: danger when the recorded action collides within this (s; default 1.5: ours).
       dt: arc sampling step (s; default 0.1: ours).
-      v_res, w_res: one grid step (m/s, rad/s; defaults 0.3, 0.24: DESIGN.md's action grid).
+      v_res, w_res: one grid step (m/s, rad/s; defaults 0.3, 0.24: ours, the action grid's).
       margin_m: extra footprint margin (m; default 0.05: ours, a person's caution).
       forbidden_terrain: terrain types an arc must not enter unless already on one (default road).
       min_hold_frames: frames a changed answer must hold before it is taken up (default 3: ours).
