@@ -1,4 +1,4 @@
-"""Flax modules: the DINOv2 encoder, the reward model, policy / Q / V networks.
+"""Flax modules: the DINOv2 encoder, the reward model and its XLA:CPU kernels, policy / Q / V networks.
 
 Names are exported lazily so that importing one module does not build the others.
 """
