@@ -1,131 +1,22 @@
 """DINOv2 in Flax: PyTorch-semantics bicubic resize (hand values), weight layouts, a NumPy forward
-reference, the real ViT-S/14 shape, and bad weight files. (Torch parity: tests/parity.)"""
+reference, the real ViT-S/14 shape. (Weight files: test_dinov2_weights.py; torch parity: tests/parity.)"""
 
 from __future__ import annotations
 
 import math
-import struct
-import zipfile
 
 import numpy as np
 import pytest
 
-from halo_jax.errors import InputError
+from dinov2_support import TINY, numpy_forward, params_to_official, write_pth, write_tiny_files
 from halo_jax.nn import dinov2
-from halo_jax.nn.dinov2 import (ARCHS, Dinov2Config, apply_dinov2, init_params, load_encoder,
-                                official_to_transformers, params_to_official, resize_pos_embed,
-                                torch_bicubic_resize)
-
-TINY = Dinov2Config("tiny", embed_dim=32, depth=2, num_heads=2)  # 224 px -> 16 x 16 patches
-
-
-# ----------------------------------------------------------------------------------------------
-# helpers: a torch-free writer of the torch zip checkpoint format, a random official state dict,
-# and a plain NumPy forward pass of the official model
-# ----------------------------------------------------------------------------------------------
-
-def write_pth(path, sd: dict[str, np.ndarray], prefix: str = "archive") -> None:
-    """What `torch.save(state_dict)` writes: a zip of a protocol-2 pickle and raw storages."""
-
-    def uni(s: str) -> bytes:
-        b = s.encode()
-        return b"X" + struct.pack("<I", len(b)) + b
-
-    def glob(mod: str, name: str) -> bytes:
-        return b"c" + mod.encode() + b"\n" + name.encode() + b"\n"
-
-    def tup(items) -> bytes:
-        return b"(" + b"".join(items) + b"t"
-
-    def i32(i: int) -> bytes:
-        return b"J" + struct.pack("<i", int(i))
-
-    pkl = bytearray(b"\x80\x02" + glob("collections", "OrderedDict") + b")R(")
-    storages = {}
-    for n, (k, v) in enumerate(sd.items()):
-        v = np.ascontiguousarray(v, np.float32)
-        storages[str(n)] = v.tobytes()
-        pid = tup([uni("storage"), glob("torch", "FloatStorage"), uni(str(n)), uni("cpu"), i32(v.size)]) + b"Q"
-        pkl += uni(k) + glob("torch._utils", "_rebuild_tensor_v2") + b"(" + pid + i32(0)
-        pkl += tup([i32(s) for s in v.shape]) + tup([i32(s // 4) for s in v.strides])
-        pkl += b"\x89" + glob("collections", "OrderedDict") + b")R" + b"tR"
-    pkl += b"u."
-    with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED) as z:
-        z.writestr(f"{prefix}/data.pkl", bytes(pkl))
-        z.writestr(f"{prefix}/byteorder", "little")
-        for key, raw in storages.items():
-            z.writestr(f"{prefix}/data/{key}", raw)
-        z.writestr(f"{prefix}/version", "3\n")
-
-
-def random_official(config: Dinov2Config, grid: int = 5, seed: int = 0) -> dict[str, np.ndarray]:
-    """Random official-named weights with a (grid x grid) pre-training positional grid."""
-    rng = np.random.default_rng(seed)
-    d, m, p = config.embed_dim, config.mlp_dim, config.patch_size
-
-    def r(*shape, s=0.1):
-        return (s * rng.standard_normal(shape)).astype(np.float32)
-
-    sd = {"cls_token": r(1, 1, d, s=0.5), "mask_token": r(1, d), "pos_embed": r(1, 1 + grid * grid, d, s=0.5),
-          "patch_embed.proj.weight": r(d, 3, p, p, s=0.05), "patch_embed.proj.bias": r(d),
-          "norm.weight": 1 + r(d), "norm.bias": r(d)}
-    for i in range(config.depth):
-        b = f"blocks.{i}."
-        sd |= {b + "norm1.weight": 1 + r(d), b + "norm1.bias": r(d),
-               b + "attn.qkv.weight": r(3 * d, d, s=0.2), b + "attn.qkv.bias": r(3 * d),
-               b + "attn.proj.weight": r(d, d, s=0.2), b + "attn.proj.bias": r(d),
-               b + "ls1.gamma": 0.5 + r(d), b + "norm2.weight": 1 + r(d), b + "norm2.bias": r(d),
-               b + "mlp.fc1.weight": r(m, d, s=0.2), b + "mlp.fc1.bias": r(m),
-               b + "mlp.fc2.weight": r(d, m, s=0.1), b + "mlp.fc2.bias": r(d), b + "ls2.gamma": 0.5 + r(d)}
-    return sd
-
-
-def numpy_forward(sd, images, config: Dinov2Config, rule: str) -> np.ndarray:
-    """Official DINOv2 forward in float64 NumPy (conv as an explicit sum, erf GELU via math.erf)."""
-    f = {k: np.asarray(v, np.float64) for k, v in sd.items()}
-    d, p, g, nh = config.embed_dim, config.patch_size, config.grid, config.num_heads
-    x = images.astype(np.float64) / 255.0
-    x = (x - np.array(dinov2.IMAGENET_MEAN)) / np.array(dinov2.IMAGENET_STD)
-    b = x.shape[0]
-    patches = x.reshape(b, g, p, g, p, 3)
-    tok = np.einsum("bgihjc,dcij->bghd", patches, f["patch_embed.proj.weight"]).reshape(b, g * g, d)
-    tok = tok + f["patch_embed.proj.bias"]
-    pos = resize_pos_embed(sd["pos_embed"], g, rule).astype(np.float64)
-    x = np.concatenate([np.broadcast_to(f["cls_token"], (b, 1, d)), tok], axis=1) + pos
-
-    def ln(x, w, bb):
-        mu = x.mean(-1, keepdims=True)
-        var = ((x - mu) ** 2).mean(-1, keepdims=True)
-        return (x - mu) / np.sqrt(var + 1e-6) * w + bb
-
-    erf = np.vectorize(math.erf)
-    for i in range(config.depth):
-        k = f"blocks.{i}."
-        h = ln(x, f[k + "norm1.weight"], f[k + "norm1.bias"])
-        qkv = (h @ f[k + "attn.qkv.weight"].T + f[k + "attn.qkv.bias"]).reshape(b, -1, 3, nh, d // nh)
-        q, kk, v = (qkv[:, :, j].transpose(0, 2, 1, 3) for j in range(3))
-        a = q @ kk.transpose(0, 1, 3, 2) / math.sqrt(d // nh)
-        a = np.exp(a - a.max(-1, keepdims=True))
-        a /= a.sum(-1, keepdims=True)
-        o = (a @ v).transpose(0, 2, 1, 3).reshape(b, -1, d)
-        x = x + f[k + "ls1.gamma"] * (o @ f[k + "attn.proj.weight"].T + f[k + "attn.proj.bias"])
-        h = ln(x, f[k + "norm2.weight"], f[k + "norm2.bias"])
-        h = h @ f[k + "mlp.fc1.weight"].T + f[k + "mlp.fc1.bias"]
-        h = 0.5 * h * (1 + erf(h / math.sqrt(2)))
-        x = x + f[k + "ls2.gamma"] * (h @ f[k + "mlp.fc2.weight"].T + f[k + "mlp.fc2.bias"])
-    return ln(x, f["norm.weight"], f["norm.bias"])[:, 1:]
+from halo_jax.nn.dinov2 import ARCHS, apply_dinov2, init_params, resize_pos_embed, torch_bicubic_resize
+from halo_jax.nn.dinov2_weights import load_encoder
 
 
 @pytest.fixture(scope="module")
 def tiny_files(tmp_path_factory):
-    from safetensors.numpy import save_file
-
-    root = tmp_path_factory.mktemp("dinov2")
-    sd = random_official(TINY)
-    write_pth(root / "tiny.pth", sd)
-    save_file(official_to_transformers(sd), str(root / "model.safetensors"))
-    images = np.random.default_rng(1).integers(0, 256, (2, 224, 224, 3), dtype=np.uint8)
-    return root, sd, images
+    return write_tiny_files(tmp_path_factory.mktemp("dinov2"))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -223,29 +114,6 @@ def test_forward_matches_numpy_reference(tiny_files, source):
     np.testing.assert_allclose(np.asarray(out), ref, atol=2e-4)
 
 
-def test_layouts_agree_and_the_switch_overrides(tiny_files, tmp_path):
-    from safetensors.numpy import save_file
-
-    root, sd, images = tiny_files
-    a = np.asarray(load_encoder(root / "tiny.pth", arch=TINY, pos_interp="transformers")(images))
-    b = np.asarray(load_encoder(root / "model.safetensors", arch=TINY)(images))
-    np.testing.assert_allclose(a, b, atol=1e-5)
-    c = np.asarray(load_encoder(root / "tiny.pth", arch=TINY)(images))  # auto -> official
-    assert np.abs(a - c).max() > 1e-3
-    # transformers-5 native names (q_proj/k_proj/v_proj/o_proj) and a model-with-head prefix.
-    native = {}
-    for k, v in official_to_transformers(sd).items():
-        k = (k.replace("attention.attention.query", "attention.q_proj")
-              .replace("attention.attention.key", "attention.k_proj")
-              .replace("attention.attention.value", "attention.v_proj")
-              .replace("attention.output.dense", "attention.o_proj"))
-        native["dinov2." + k] = v
-    native["classifier.weight"] = np.zeros((3, 64), np.float32)
-    save_file(native, str(tmp_path / "model.safetensors"))
-    d = np.asarray(load_encoder(tmp_path, arch=TINY)(images))  # a directory holding model.safetensors
-    np.testing.assert_allclose(d, b, atol=1e-6)
-
-
 def test_vits14_real_shape_round_trip(tmp_path):
     """The real ViT-S/14: our random params -> official .pth -> loader -> same tokens (B, 256, 384)."""
     import jax
@@ -267,61 +135,3 @@ def test_vits14_real_shape_round_trip(tmp_path):
     np.testing.assert_allclose(out.mean(-1), 0, atol=1e-4)
     with pytest.raises(ValueError, match="uint8"):
         encode(images.astype(np.float32))
-
-
-# ----------------------------------------------------------------------------------------------
-# bad weight files
-# ----------------------------------------------------------------------------------------------
-
-def test_missing_empty_and_foreign_files(tmp_path):
-    with pytest.raises(InputError, match="no such weights file"):
-        load_encoder(tmp_path / "nope.pth")
-    (tmp_path / "empty.pth").write_bytes(b"")
-    with pytest.raises(InputError, match="empty.pth: empty weights file"):
-        load_encoder(tmp_path / "empty.pth")
-    (tmp_path / "notes.txt").write_text("hello, I am not a checkpoint\n")
-    with pytest.raises(InputError, match="notes.txt: neither"):
-        load_encoder(tmp_path / "notes.txt")
-    with pytest.raises(InputError, match="without model.safetensors"):
-        load_encoder(tmp_path)
-    with pytest.raises(InputError, match="pos_interp"):
-        load_encoder(tmp_path / "nope.pth", pos_interp="bilinear")
-    with pytest.raises(InputError, match="arch"):
-        load_encoder(tmp_path / "nope.pth", arch="vitg14")
-
-
-def test_truncated_and_malicious_pth(tiny_files, tmp_path):
-    root, _, _ = tiny_files
-    raw = (root / "tiny.pth").read_bytes()
-    (tmp_path / "cut.pth").write_bytes(raw[: len(raw) // 2])
-    with pytest.raises(InputError, match="cut.pth: cannot read torch checkpoint"):
-        load_encoder(tmp_path / "cut.pth", arch=TINY)
-    # A pickle that calls os.system must be refused, not run.
-    evil = b"\x80\x02cos\nsystem\nX\x04\x00\x00\x00true\x85R."
-    with zipfile.ZipFile(tmp_path / "evil.pth", "w") as z:
-        z.writestr("archive/data.pkl", evil)
-    with pytest.raises(InputError, match="evil.pth: .*unsupported object os.system"):
-        load_encoder(tmp_path / "evil.pth", arch=TINY)
-
-
-def test_wrong_shapes_name_the_file_and_key(tiny_files, tmp_path):
-    root, sd, _ = tiny_files
-    with pytest.raises(InputError, match=r"tiny.pth: pos_embed has shape \(1, 26, 32\), "
-                                         r"expected \(1, 1 \+ M\*M, 384\) for vits14"):
-        load_encoder(root / "tiny.pth")  # tiny weights, ViT-S architecture
-    bad = dict(sd)
-    bad["blocks.1.mlp.fc1.weight"] = bad["blocks.1.mlp.fc1.weight"][:100]
-    write_pth(tmp_path / "bad.pth", bad)
-    with pytest.raises(InputError, match=r"bad.pth: blocks.1.mlp.fc1.weight has shape \(100, 32\)"):
-        load_encoder(tmp_path / "bad.pth", arch=TINY)
-    missing = {k: v for k, v in sd.items() if k != "blocks.0.ls1.gamma"}
-    write_pth(tmp_path / "missing.pth", missing)
-    with pytest.raises(InputError, match="missing.pth: missing blocks.0.ls1.gamma"):
-        load_encoder(tmp_path / "missing.pth", arch=TINY)
-    deeper = random_official(Dinov2Config("d3", 32, 3, 2))
-    write_pth(tmp_path / "deeper.pth", deeper)
-    with pytest.raises(InputError, match="deeper.pth: 3 blocks, expected 2"):
-        load_encoder(tmp_path / "deeper.pth", arch=TINY)
-    write_pth(tmp_path / "other.pth", {"fc.weight": np.zeros((2, 2), np.float32)})
-    with pytest.raises(InputError, match="other.pth: not a DINOv2 state dict"):
-        load_encoder(tmp_path / "other.pth", arch=TINY)

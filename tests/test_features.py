@@ -163,9 +163,9 @@ def test_corrupt_and_missing_files_raise(tmp_path):
 
 
 def _tiny_dinov2(tmp_path, **overrides):
-    from test_dinov2 import TINY, random_official, write_pth
+    from dinov2_support import TINY, random_official, write_pth
 
-    from halo_jax.nn.dinov2 import load_encoder
+    from halo_jax.nn.dinov2_weights import load_encoder
 
     sd = random_official(TINY)
     sd.update(overrides)
@@ -208,7 +208,7 @@ def test_cli_writes_features_for_a_folder_of_episodes(tmp_path, capsys):
 @pytest.mark.parametrize("case", ["missing_weights", "wrong_shapes", "no_weights", "not_episode",
                                   "unknown_encoder", "weights_for_patchproj", "bad_batch"])
 def test_cli_bad_input(tmp_path, capsys, case):
-    from test_dinov2 import TINY, random_official, write_pth
+    from dinov2_support import TINY, random_official, write_pth
 
     ep = make_episode(tmp_path / "ep", t=2)
     write_pth(tmp_path / "tiny.pth", random_official(TINY))

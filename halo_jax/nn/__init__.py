@@ -8,7 +8,7 @@ from __future__ import annotations
 from halo_jax._lazy import lazy_exports
 
 _EXPORTS = {
-    "load_encoder": "halo_jax.nn.dinov2",
+    "load_encoder": "halo_jax.nn.dinov2_weights",
     "RewardModel": "halo_jax.nn.reward_model",
     "RewardModelConfig": "halo_jax.nn.reward_model",
     "ActionGridConfig": "halo_jax.nn.reward_model",

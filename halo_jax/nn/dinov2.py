@@ -1,43 +1,31 @@
-"""DINOv2 ViT/14 in Flax, with weights from the official `.pth` and the Hugging Face layouts.
+"""DINOv2 ViT/14 in Flax: the model, its inference path and the positional-grid resize.
 
 The frozen encoder of HALO (paper: "DINOv2 ViT-S/14 patch features"). The network is the
 register-free DINOv2 ViT: 14 x 14 patch embedding, CLS token, learned positional embedding,
 pre-norm blocks `x + ls1(attn(norm1(x)))`, `x + ls2(mlp(norm2(x)))` with LayerScale, exact (erf)
-GELU, LayerNorm eps 1e-6, a final LayerNorm. `encode` returns the normed patch tokens (the CLS
-token is dropped): (B, 256, 384) for ViT-S/14 at 224 x 224.
+GELU, LayerNorm eps 1e-6, a final LayerNorm. `apply_dinov2` returns the normed patch tokens (the
+CLS token is dropped): (B, 256, 384) for ViT-S/14 at 224 x 224.
 
-Weights (`load_encoder`) come from either layout, detected from the file's content:
-
-- official (`dinov2_vits14_pretrain.pth`, a torch zip archive of pickled tensors). Read here
-  WITHOUT torch: a restricted unpickler that only rebuilds tensors (nothing else is executed).
-- Hugging Face (`facebook/dinov2-small` `model.safetensors`, or a directory holding it), read
-  with `safetensors.numpy`; q/k/v are merged into one qkv projection, transformers-5 native
-  names (`q_proj`/`k_proj`/`v_proj`/`o_proj`) are accepted too.
+Reading weight files and converting their layouts into this module's parameter tree is
+`halo_jax.nn.dinov2_weights` (`load_encoder`).
 
 The checkpoints carry a 37 x 37 positional grid (518 px pre-training); it is resized ONCE, at
 load time, to the 16 x 16 grid of 224 px inputs with the rule of the weights' own code:
 
-- "official": `F.interpolate(pos, scale_factor=((16 + 0.1) / 37,) * 2, mode="bicubic")` --
-  the source coordinates use the given scale factor (37 / 16.1), not the output size;
+- "official" (DINOv2's `vision_transformer.py`, interpolate_offset 0.1):
+  `F.interpolate(pos, scale_factor=((16 + 0.1) / 37,) * 2, mode="bicubic")` -- the source
+  coordinates use the given scale factor (37 / 16.1), not the output size;
 - "transformers" (5.x): `F.interpolate(pos, size=(16, 16), mode="bicubic")` -- scale 37 / 16.
 
 Both are PyTorch's bicubic (Keys A = -0.75, align_corners False, border indices clamped),
-re-implemented in NumPy float32 in `torch_bicubic_resize`. `pos_interp="auto"` picks "official"
-for `.pth` files and "transformers" for safetensors; the rule used is recorded with features.
+re-implemented in NumPy float32 in `torch_bicubic_resize`.
 """
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import functools
-import hashlib
 import math
-import os
-import pickle
-import re
-import struct
-import zipfile
 from typing import Any
 
 import flax.linen as nn
@@ -47,18 +35,18 @@ import numpy as np
 
 from halo_jax.errors import InputError
 
-# ImageNet statistics, as in DINOv2's eval transform (authors' code: dinov2/data/transforms.py).
+# ImageNet statistics, as in DINOv2's eval transform (dinov2/data/transforms.py).
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 POS_INTERP_RULES = ("auto", "official", "transformers")
-# Official code: interpolate_offset = 0.1 (dinov2/models/vision_transformer.py).
+# DINOv2's interpolate_offset = 0.1 (dinov2/models/vision_transformer.py).
 OFFICIAL_INTERPOLATE_OFFSET = 0.1
 
 
 @dataclasses.dataclass(frozen=True)
 class Dinov2Config:
-    """Shape of a DINOv2 ViT/14 (all fields from the authors' code unless noted)."""
+    """Shape of a DINOv2 ViT/14 (all fields from DINOv2's published models unless noted)."""
 
     name: str = "vits14"
     """architecture name used in encoder names (`dinov2_<name>`)."""
@@ -185,10 +173,9 @@ def apply_dinov2(params, images, *, config: Dinov2Config):
 def init_params(config: Dinov2Config, seed: int = 0) -> dict:
     """Random parameters in our tree layout (benchmarks and tests; not a trained model).
 
-    The authors' initialisation, leaf by leaf, drawn on the host with NumPy (tracing Flax's
-    `init`, or eager `jax.random`, costs 13-20 s for ViT-S on 2 CPU cores): weights
-    N(0, 0.02) clipped at 2 sigma, biases 0, LayerNorm scale 1, LayerScale 1e-5, CLS
-    N(0, 1e-6), positional N(0, 0.02).
+    DINOv2's initialisation, leaf by leaf, drawn on the host with NumPy (tracing Flax's
+    `init`, or eager `jax.random`, is far slower on a CPU): weights N(0, 0.02) clipped at
+    2 sigma, biases 0, LayerNorm scale 1, LayerScale 1e-5, CLS N(0, 1e-6), positional N(0, 0.02).
     """
     dummy = jax.ShapeDtypeStruct((1, config.image_size, config.image_size, 3), jnp.uint8)
     shapes = jax.eval_shape(Dinov2(config).init, jax.random.key(0), dummy)["params"]
@@ -299,280 +286,7 @@ def resize_pos_embed(pos_embed: np.ndarray, grid: int, rule: str) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------
-# Reading weight files
-# ----------------------------------------------------------------------------------------------
-
-_STORAGE_DTYPES = {
-    "FloatStorage": np.float32, "DoubleStorage": np.float64, "HalfStorage": np.float16,
-    "BFloat16Storage": "bfloat16", "LongStorage": np.int64, "IntStorage": np.int32,
-    "ShortStorage": np.int16, "CharStorage": np.int8, "ByteStorage": np.uint8, "BoolStorage": np.bool_,
-}
-
-
-@dataclasses.dataclass(frozen=True)
-class _StorageType:
-    name: str
-
-
-def _rebuild_tensor_v2(storage, storage_offset, size, stride, *_unused):
-    if len(size) == 0:
-        return np.array(storage[storage_offset])
-    item = storage.itemsize
-    view = np.lib.stride_tricks.as_strided(storage[storage_offset:], shape=tuple(size),
-                                           strides=tuple(s * item for s in stride))
-    return np.array(view)
-
-
-def _rebuild_parameter(data, *_unused):
-    return data
-
-
-class _PthUnpickler(pickle.Unpickler):
-    """Rebuilds tensors as NumPy arrays; refuses every other global (no code runs from the file)."""
-
-    def __init__(self, fileobj, archive: zipfile.ZipFile, prefix: str, byteorder: str):
-        super().__init__(fileobj)
-        self._archive, self._prefix, self._byteorder = archive, prefix, byteorder
-
-    def find_class(self, module, name):
-        if module == "torch._utils" and name == "_rebuild_tensor_v2":
-            return _rebuild_tensor_v2
-        if module == "torch._utils" and name == "_rebuild_parameter":
-            return _rebuild_parameter
-        if module == "collections" and name == "OrderedDict":
-            return collections.OrderedDict
-        if module == "torch" and name in _STORAGE_DTYPES:
-            return _StorageType(name)
-        raise pickle.UnpicklingError(f"unsupported object {module}.{name}")
-
-    def persistent_load(self, pid):
-        if not (isinstance(pid, tuple) and len(pid) >= 3 and pid[0] == "storage"):
-            raise pickle.UnpicklingError(f"unsupported persistent id {pid!r}")
-        storage_type, key = pid[1], pid[2]
-        if not isinstance(storage_type, _StorageType):
-            raise pickle.UnpicklingError(f"unsupported storage {storage_type!r}")
-        raw = self._archive.read(f"{self._prefix}data/{key}")
-        dtype = _STORAGE_DTYPES[storage_type.name]
-        end = "<" if self._byteorder == "little" else ">"
-        if dtype == "bfloat16":
-            bits = np.frombuffer(raw, dtype=end + "u2").astype(np.uint32) << 16
-            return bits.view(np.float32)
-        return np.frombuffer(raw, dtype=np.dtype(dtype).newbyteorder(end))
-
-
-def read_pth(path: str) -> dict[str, np.ndarray]:
-    """State dict of a torch zip checkpoint (`torch.save`, PyTorch >= 1.6) as NumPy arrays, without torch."""
-    try:
-        with zipfile.ZipFile(path) as archive:
-            names = archive.namelist()
-            pkl = [n for n in names if n.endswith("data.pkl")]
-            if not pkl:
-                raise InputError(f"{path}: zip file without data.pkl (not a torch checkpoint)")
-            prefix = pkl[0][: -len("data.pkl")]
-            byteorder = "little"
-            if f"{prefix}byteorder" in names:
-                byteorder = archive.read(f"{prefix}byteorder").decode().strip()
-            with archive.open(pkl[0]) as f:
-                obj = _PthUnpickler(f, archive, prefix, byteorder).load()
-    except InputError:
-        raise
-    except (zipfile.BadZipFile, pickle.UnpicklingError, EOFError, KeyError, ValueError, TypeError,
-            AttributeError, struct.error) as err:
-        raise InputError(f"{path}: cannot read torch checkpoint ({type(err).__name__}: {err})") from None
-    if isinstance(obj, dict):
-        for wrapper in ("model", "state_dict", "teacher"):  # common checkpoint wrappers
-            if wrapper in obj and isinstance(obj[wrapper], dict) and not isinstance(obj.get("cls_token"), np.ndarray):
-                obj = obj[wrapper]
-                break
-    if not isinstance(obj, dict) or not all(isinstance(v, np.ndarray) for v in obj.values()):
-        raise InputError(f"{path}: checkpoint is not a plain state dict of tensors")
-    return dict(obj)
-
-
-def read_safetensors(path: str) -> dict[str, np.ndarray]:
-    from safetensors.numpy import load_file
-
-    try:
-        return dict(load_file(path))
-    except Exception as err:  # safetensors raises its own SafetensorError / OSError / TypeError (bf16)
-        raise InputError(f"{path}: cannot read safetensors ({type(err).__name__}: {err})") from None
-
-
-def read_weights(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], str, str]:
-    """(state dict, file format "pth" | "safetensors", resolved path); format from the content."""
-    path = os.fspath(path)
-    if os.path.isdir(path):
-        candidate = os.path.join(path, "model.safetensors")
-        if not os.path.isfile(candidate):
-            raise InputError(f"{path}: directory without model.safetensors")
-        path = candidate
-    if not os.path.exists(path):
-        raise InputError(f"{path}: no such weights file")
-    size = os.path.getsize(path)
-    if size == 0:
-        raise InputError(f"{path}: empty weights file")
-    with open(path, "rb") as f:
-        head = f.read(16)
-    if head[:4] == b"PK\x03\x04":
-        return read_pth(path), "pth", path
-    if len(head) >= 9 and head[8:9] == b"{":
-        header_len = struct.unpack("<Q", head[:8])[0]
-        if 8 + header_len <= size:
-            return read_safetensors(path), "safetensors", path
-    raise InputError(f"{path}: neither a torch .pth (zip) checkpoint nor a .safetensors file")
-
-
-def file_sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 22), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-# ----------------------------------------------------------------------------------------------
-# Layouts -> our parameter tree
-# ----------------------------------------------------------------------------------------------
-
-_PREFIXES = ("module.", "dinov2.", "backbone.")
-
-
-def _strip_prefixes(sd: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    for prefix in _PREFIXES:
-        if sd and all(k.startswith(prefix) for k in sd):
-            sd = {k[len(prefix):]: v for k, v in sd.items()}
-    # A model with a head (e.g. Dinov2ForImageClassification) keeps the backbone under "dinov2.".
-    if any(k.startswith("dinov2.") for k in sd):
-        sd = {k[len("dinov2."):]: v for k, v in sd.items() if k.startswith("dinov2.")}
-    return sd
-
-
-def detect_layout(sd: dict[str, np.ndarray]) -> str:
-    """ "official" (blocks.N.attn.qkv) or "transformers" (encoder.layer.N...)."""
-    if "blocks.0.attn.qkv.weight" in sd or any(re.match(r"blocks\.\d+\.\d+\.attn\.qkv\.weight$", k) for k in sd):
-        return "official"
-    if any(k.startswith("encoder.layer.0.") for k in sd):
-        return "transformers"
-    return "unknown"
-
-
-def _official_names(sd: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Flatten chunked block names `blocks.C.N.` (block_chunks > 0) to `blocks.N.`."""
-    out = {}
-    for k, v in sd.items():
-        m = re.match(r"blocks\.\d+\.(\d+)\.(.*)$", k)
-        out[f"blocks.{m.group(1)}.{m.group(2)}" if m else k] = v
-    return out
-
-
-def _transformers_to_official(sd: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Rename the Hugging Face layout to the official names, merging q, k, v into qkv."""
-    out: dict[str, np.ndarray] = {}
-    simple = {
-        "embeddings.cls_token": "cls_token",
-        "embeddings.mask_token": "mask_token",
-        "embeddings.position_embeddings": "pos_embed",
-        "embeddings.patch_embeddings.projection.weight": "patch_embed.proj.weight",
-        "embeddings.patch_embeddings.projection.bias": "patch_embed.proj.bias",
-        "layernorm.weight": "norm.weight",
-        "layernorm.bias": "norm.bias",
-    }
-    block = {
-        "norm1": "norm1", "norm2": "norm2", "mlp.fc1": "mlp.fc1", "mlp.fc2": "mlp.fc2",
-        "attention.output.dense": "attn.proj", "attention.o_proj": "attn.proj",
-    }
-    qkv: dict[tuple[int, str], dict[str, np.ndarray]] = collections.defaultdict(dict)
-    for k, v in sd.items():
-        if k in simple:
-            out[simple[k]] = v
-            continue
-        m = re.match(r"encoder\.layer\.(\d+)\.(.+)\.(weight|bias|lambda1)$", k)
-        if not m:
-            out[k] = v  # unknown keys are reported by the converter
-            continue
-        i, mod, leaf = int(m.group(1)), m.group(2), m.group(3)
-        if mod in ("layer_scale1", "layer_scale2") and leaf == "lambda1":
-            out[f"blocks.{i}.ls{mod[-1]}.gamma"] = v
-        elif mod in block:
-            out[f"blocks.{i}.{block[mod]}.{leaf}"] = v
-        else:
-            qm = re.match(r"attention\.(?:attention\.(query|key|value)|(q|k|v)_proj)$", mod)
-            if qm is None:
-                out[k] = v
-                continue
-            which = (qm.group(1) or qm.group(2))[0]  # q / k / v
-            qkv[(i, leaf)][which] = v
-    for (i, leaf), parts in qkv.items():
-        if set(parts) != {"q", "k", "v"}:
-            missing = sorted({"q", "k", "v"} - set(parts))
-            raise InputError(f"encoder.layer.{i}.attention: missing {', '.join(missing)} {leaf}")
-        out[f"blocks.{i}.attn.qkv.{leaf}"] = np.concatenate([parts["q"], parts["k"], parts["v"]], axis=0)
-    return out
-
-
-def official_to_params(sd: dict[str, np.ndarray], config: Dinov2Config, *, pos_interp: str,
-                       where: str = "weights") -> dict:
-    """Official-named state dict -> our Flax parameter tree, checking every shape against `config`."""
-    d, mlp, p = config.embed_dim, config.mlp_dim, config.patch_size
-    used: set[str] = set()
-
-    def get(key: str, shape: tuple[int, ...]) -> np.ndarray:
-        if key not in sd:
-            raise InputError(f"{where}: missing {key} (expected shape {shape} for {config.name})")
-        arr = np.asarray(sd[key])
-        if tuple(arr.shape) != tuple(shape):
-            raise InputError(f"{where}: {key} has shape {tuple(arr.shape)}, expected {tuple(shape)} for {config.name}")
-        if not np.issubdtype(arr.dtype, np.floating):
-            raise InputError(f"{where}: {key} has dtype {arr.dtype}, expected floating point")
-        used.add(key)
-        return arr.astype(np.float32)
-
-    def dense(prefix: str, din: int, dout: int) -> dict:
-        return {"kernel": get(f"{prefix}.weight", (dout, din)).T.copy(), "bias": get(f"{prefix}.bias", (dout,))}
-
-    def norm(prefix: str) -> dict:
-        return {"scale": get(f"{prefix}.weight", (d,)), "bias": get(f"{prefix}.bias", (d,))}
-
-    if "register_tokens" in sd:
-        raise InputError(f"{where}: register_tokens present: DINOv2-with-registers checkpoints are not supported")
-    if "pos_embed" not in sd:
-        raise InputError(f"{where}: missing pos_embed")
-    n_pos = int(np.asarray(sd["pos_embed"]).shape[1]) - 1 if np.ndim(sd["pos_embed"]) == 3 else -1
-    m = int(round(math.sqrt(max(n_pos, 0))))
-    if n_pos <= 0 or m * m != n_pos or np.shape(sd["pos_embed"])[2] != d:
-        raise InputError(f"{where}: pos_embed has shape {tuple(np.shape(sd['pos_embed']))}, "
-                         f"expected (1, 1 + M*M, {d}) for {config.name}")
-    conv = get("patch_embed.proj.weight", (d, 3, p, p))
-    params = {
-        "patch_embed": {"kernel": conv.transpose(2, 3, 1, 0).reshape(p * p * 3, d).copy(),
-                        "bias": get("patch_embed.proj.bias", (d,))},
-        "cls_token": get("cls_token", (1, 1, d)),
-        "pos_embed": resize_pos_embed(get("pos_embed", (1, 1 + m * m, d)), config.grid, pos_interp),
-        "norm": norm("norm"),
-    }
-    for i in range(config.depth):
-        b = f"blocks.{i}"
-        params[f"blocks_{i}"] = {
-            "norm1": norm(f"{b}.norm1"),
-            "attn": {"qkv": dense(f"{b}.attn.qkv", d, 3 * d), "proj": dense(f"{b}.attn.proj", d, d)},
-            "ls1": {"gamma": get(f"{b}.ls1.gamma", (d,))},
-            "norm2": norm(f"{b}.norm2"),
-            "fc1": dense(f"{b}.mlp.fc1", d, mlp),
-            "fc2": dense(f"{b}.mlp.fc2", mlp, d),
-            "ls2": {"gamma": get(f"{b}.ls2.gamma", (d,))},
-        }
-    extra_blocks = sorted({int(k.split(".")[1]) for k in sd if re.match(r"blocks\.\d+\.", k)} - set(range(config.depth)))
-    if extra_blocks:
-        raise InputError(f"{where}: {extra_blocks[-1] + 1} blocks, expected {config.depth} for {config.name}")
-    # mask_token is a pre-training parameter; it takes no part in inference.
-    leftover = sorted(set(sd) - used - {"mask_token"})
-    if leftover:
-        raise InputError(f"{where}: unexpected parameter {leftover[0]} ({len(leftover)} unused) for {config.name}")
-    return params
-
-
-# ----------------------------------------------------------------------------------------------
-# Public API
+# The encoder object
 # ----------------------------------------------------------------------------------------------
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -607,86 +321,3 @@ class Dinov2Encoder:
         if images.ndim != 4 or tuple(images.shape[1:]) != (s, s, 3) or images.dtype != np.uint8:
             raise ValueError(f"images: expected uint8 (B, {s}, {s}, 3), got {images.dtype} {tuple(images.shape)}")
         return apply_dinov2(self.params, images, config=self.config)
-
-
-def load_encoder(weights_path: str | os.PathLike, *, arch: str | Dinov2Config = "vits14",
-                 pos_interp: str = "auto") -> Dinov2Encoder:
-    """Load DINOv2 weights (official `.pth` or Hugging Face safetensors) into a jitted encoder.
-
-    `pos_interp`: "auto" (official rule for `.pth`, transformers' rule for safetensors),
-    "official" or "transformers". Raises InputError naming the file for a missing, unreadable
-    or mis-shaped weights file.
-    """
-    if pos_interp not in POS_INTERP_RULES:
-        raise InputError(f"pos_interp: unknown rule {pos_interp!r}; use one of {', '.join(POS_INTERP_RULES)}")
-    config = get_config(arch)
-    sd, fmt, path = read_weights(weights_path)
-    sd = _strip_prefixes(sd)
-    layout = detect_layout(sd)
-    if layout == "unknown":
-        sample = ", ".join(sorted(sd)[:3]) or "no tensors"
-        raise InputError(f"{path}: not a DINOv2 state dict (keys: {sample} ...)")
-    sd = _official_names(sd) if layout == "official" else _transformers_to_official(sd)
-    rule = pos_interp if pos_interp != "auto" else ("official" if fmt == "pth" else "transformers")
-    params = official_to_params(sd, config, pos_interp=rule, where=path)
-    params = jax.tree.map(jnp.asarray, params)
-    return Dinov2Encoder(config=config, params=params, pos_interp=rule, weights_file=path,
-                         weights_format=fmt, weights_layout=layout, weights_sha256=file_sha256(path))
-
-
-def params_to_official(params: dict, config: Dinov2Config) -> dict[str, np.ndarray]:
-    """Our tree -> official-named state dict (pos_embed as stored in `params`); the inverse map, for tests and export."""
-    d, p = config.embed_dim, config.patch_size
-    sd = {
-        "cls_token": np.asarray(params["cls_token"]),
-        "pos_embed": np.asarray(params["pos_embed"]),
-        "patch_embed.proj.weight": np.asarray(params["patch_embed"]["kernel"]).reshape(p, p, 3, d).transpose(3, 2, 0, 1).copy(),
-        "patch_embed.proj.bias": np.asarray(params["patch_embed"]["bias"]),
-        "norm.weight": np.asarray(params["norm"]["scale"]),
-        "norm.bias": np.asarray(params["norm"]["bias"]),
-    }
-    for i in range(config.depth):
-        blk, b = params[f"blocks_{i}"], f"blocks.{i}"
-        for ours, theirs in (("norm1", "norm1"), ("norm2", "norm2")):
-            sd[f"{b}.{theirs}.weight"] = np.asarray(blk[ours]["scale"])
-            sd[f"{b}.{theirs}.bias"] = np.asarray(blk[ours]["bias"])
-        for ours, theirs in ((blk["attn"]["qkv"], "attn.qkv"), (blk["attn"]["proj"], "attn.proj"),
-                             (blk["fc1"], "mlp.fc1"), (blk["fc2"], "mlp.fc2")):
-            sd[f"{b}.{theirs}.weight"] = np.asarray(ours["kernel"]).T.copy()
-            sd[f"{b}.{theirs}.bias"] = np.asarray(ours["bias"])
-        sd[f"{b}.ls1.gamma"] = np.asarray(blk["ls1"]["gamma"])
-        sd[f"{b}.ls2.gamma"] = np.asarray(blk["ls2"]["gamma"])
-    return {k: np.ascontiguousarray(v, np.float32) for k, v in sd.items()}
-
-
-def official_to_transformers(sd: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Official names -> the Hugging Face `facebook/dinov2-*` safetensors names (qkv split)."""
-    out = {}
-    rename = {
-        "cls_token": "embeddings.cls_token", "mask_token": "embeddings.mask_token",
-        "pos_embed": "embeddings.position_embeddings",
-        "patch_embed.proj.weight": "embeddings.patch_embeddings.projection.weight",
-        "patch_embed.proj.bias": "embeddings.patch_embeddings.projection.bias",
-        "norm.weight": "layernorm.weight", "norm.bias": "layernorm.bias",
-    }
-    for k, v in sd.items():
-        if k in rename:
-            out[rename[k]] = v
-            continue
-        m = re.match(r"blocks\.(\d+)\.(.+)$", k)
-        i, rest = m.group(1), m.group(2)
-        pre = f"encoder.layer.{i}."
-        if rest.startswith("attn.qkv."):
-            leaf = rest.split(".")[-1]
-            q, kk, vv = np.split(v, 3, axis=0)
-            out[pre + f"attention.attention.query.{leaf}"] = q.copy()
-            out[pre + f"attention.attention.key.{leaf}"] = kk.copy()
-            out[pre + f"attention.attention.value.{leaf}"] = vv.copy()
-        elif rest.startswith("attn.proj."):
-            out[pre + "attention.output.dense." + rest.split(".")[-1]] = v
-        elif rest in ("ls1.gamma", "ls2.gamma"):
-            out[pre + f"layer_scale{rest[2]}.lambda1"] = v
-        else:
-            out[pre + rest] = v
-    return out
-

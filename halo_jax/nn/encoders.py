@@ -127,7 +127,7 @@ def load(name: str, weights: str | None = None, *, pos_interp: str = "auto"):
     if name in DINOV2_ENCODERS:
         if weights is None:
             raise InputError(f"--weights: encoder {name} needs a weights file (.pth or model.safetensors)")
-        from halo_jax.nn.dinov2 import load_encoder
+        from halo_jax.nn.dinov2_weights import load_encoder
 
         return load_encoder(weights, arch=DINOV2_ENCODERS[name], pos_interp=pos_interp)
     if name == "patchproj":

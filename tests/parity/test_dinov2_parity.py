@@ -17,8 +17,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from halo_jax.nn import dinov2
-from halo_jax.nn.dinov2 import Dinov2Config, load_encoder, torch_bicubic_resize
+from halo_jax.nn import dinov2, dinov2_weights
+from halo_jax.nn.dinov2 import Dinov2Config, torch_bicubic_resize
+from halo_jax.nn.dinov2_weights import load_encoder
 
 torch.manual_seed(0)
 VITS = Dinov2Config()  # ViT-S/14: the shape that matters
@@ -158,7 +159,7 @@ def test_dinov2_parity(model_and_files, source):
 def test_pth_read_without_torch_matches_torch_load(model_and_files):
     _, root, _ = model_and_files
     path = root / "dinov2_vits14_pretrain.pth"
-    ours = dinov2.read_pth(str(path))
+    ours = dinov2_weights.read_pth(str(path))
     theirs = torch.load(path, map_location="cpu", weights_only=True)
     assert set(ours) == set(theirs)
     for k, v in theirs.items():
