@@ -164,3 +164,21 @@ def test_pth_read_without_torch_matches_torch_load(model_and_files):
     assert set(ours) == set(theirs)
     for k, v in theirs.items():
         np.testing.assert_array_equal(ours[k], v.numpy())
+
+
+def test_pth_reader_accepts_what_torch_save_writes(tmp_path):
+    """The storage checks must pass real `torch.save` output: views sharing one storage, a
+    transposed view, half and bfloat16, 0-d and empty tensors, a Parameter, a tied entry."""
+    w = torch.randn(12, 5)
+    q, k, v = w.split(4)
+    sd = {"q": q, "k": k, "v": v, "t": torch.randn(3, 7).t(), "h": torch.randn(6).half(),
+          "bf": torch.randn(4).bfloat16(), "s": torch.tensor(3.5), "e": torch.zeros(0, 3),
+          "p": torch.nn.Parameter(torch.randn(2, 2))}
+    sd["tied"] = sd["q"]
+    torch.save(sd, tmp_path / "views.pth")
+    ours = dinov2_weights.read_pth(str(tmp_path / "views.pth"))
+    assert set(ours) == set(sd)
+    for key, t in sd.items():
+        ref = t.detach().float() if t.dtype == torch.bfloat16 else t.detach()
+        assert ours[key].shape == tuple(t.shape), key
+        np.testing.assert_array_equal(ours[key], ref.numpy())
