@@ -64,11 +64,15 @@ class CameraConfig:
 
     @classmethod
     def preset(cls, name: str) -> "CameraConfig":
-        """Camera preset by name: 'jackal' or 'spot'."""
+        """Camera preset by name: 'jackal' or 'spot'.
+
+        'scand_jackal' / 'scand_spot' name the same presets: episodes extracted before the names
+        were unified record those in meta.json, and they keep loading."""
         presets = {"jackal": cls.scand_jackal, "spot": cls.scand_spot}
-        if name not in presets:
+        key = {"scand_jackal": "jackal", "scand_spot": "spot"}.get(name, name) if isinstance(name, str) else None
+        if key not in presets:
             raise ValueError(f"unknown camera preset {name!r}; expected one of {sorted(presets)}")
-        return presets[name]()
+        return presets[key]()
 
     def resized(self, width: int, height: int) -> "CameraConfig":
         """The same camera with its image scaled to (width, height) (intrinsics scale with it)."""

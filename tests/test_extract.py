@@ -114,7 +114,7 @@ def test_extraction_recovers_known_drive(bags, tmp_path, robot, ros):
             assert ep.jpeg(i) == encode_jpeg(drive["images"][k], quality=90)
         assert ep.image(0).shape == (48, 64, 3)
         assert ep.meta["robot"] == robot and ep.meta["ros_version"] == ros
-        assert ep.meta["camera"] == f"scand_{robot}" and ep.meta["rate_hz"] == 5.0
+        assert ep.meta["camera"] == robot and ep.meta["rate_hz"] == 5.0
     # Two segments, split at the camera gap (2.5 s .. 3.5 s); the heading crossed +-pi.
     assert t_all[0][-1] < 2.5 and t_all[1][0] >= 3.5
     assert np.ptp(np.concatenate([e.pose[:, 2] for e in eps])) > np.pi
@@ -294,3 +294,26 @@ def test_nonfinite_odometry_messages_are_ignored(tmp_path):
     ep = read_episode(tmp_path / "out" / res.episodes[0])
     v, w = true_twist(ep.stamps - DRIVE_EPOCH_S)
     assert np.max(np.abs(ep.v - v)) < 0.05 and np.max(np.abs(ep.omega - w)) < 0.02
+
+
+def test_extracted_episode_camera_is_a_preset_annotate_reads(bags, tmp_path):
+    # extract used to record 'scand_jackal', which the annotation tool refused.
+    from halo_jax.annotate.trajectories import camera_for_episode
+    from halo_jax.geometry import CameraConfig
+
+    out = tmp_path / "eps"
+    res = extract_bag(bags[("jackal", 1)], out)
+    ep = read_episode(out / res.episodes[0])
+    camera, name, note = camera_for_episode(ep.meta, ep.image_hw)
+    assert name == "jackal" and note == "" and camera.width == ep.image_hw[1]
+    # An episode written before the rename keeps loading, with the same camera.
+    meta = json.loads((ep.path / "meta.json").read_text())
+    (ep.path / "meta.json").write_text(json.dumps({**meta, "camera": "scand_jackal"}))
+    assert read_episode(ep.path).meta["camera"] == "scand_jackal"
+    assert CameraConfig.preset("scand_jackal") == CameraConfig.preset("jackal")
+    assert CameraConfig.preset("scand_spot") == CameraConfig.preset("spot")
+    # An unknown camera is refused when the episode is read, naming the file.
+    (ep.path / "meta.json").write_text(json.dumps({**meta, "camera": "husky-cam"}))
+    with pytest.raises(InputError, match=r"meta\.json: camera: unknown camera preset 'husky-cam'"):
+        read_episode(ep.path)
+    assert str(ep.path) in str(pytest.raises(InputError, read_episode, ep.path).value)

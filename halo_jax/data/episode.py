@@ -28,6 +28,8 @@ import json
 import os
 import shutil
 import uuid
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -325,11 +327,61 @@ def write_episode(
     return path
 
 
+# What a damaged .npy / .npz raises in NumPy: a truncated zip, a bad member, a short array.
+_ARRAY_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error)
+
+
+def _reason(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return (text[0] if text else type(err).__name__)[:160]
+
+
+def _count(value) -> int | None:
+    """`value` as a non-negative int if it is one (JSON ints only: not bool, "10", 10.5 or NaN)."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        return None
+    return value if value >= 0 else None
+
+
+def check_meta(meta: dict, where) -> None:
+    """Check the format fields of an episode's meta.json; InputError naming `where` and the field."""
+    version = _count(meta.get("version"))
+    if version is None or version < 1:
+        raise InputError(f"{where}: version: expected a positive integer, got {meta.get('version')!r}")
+    if version > FORMAT_VERSION:
+        raise InputError(f"{where}: format version {version} is newer than this halo-jax reads "
+                         f"({FORMAT_VERSION})")
+    t = _count(meta.get("num_frames"))
+    if t is None or t < 1:
+        raise InputError(f"{where}: num_frames: expected a positive integer, got {meta.get('num_frames')!r}")
+    hw = meta.get("image_hw")
+    if (not isinstance(hw, list) or len(hw) != 2 or any(_count(x) is None for x in hw)
+            or min(hw) < 1):
+        raise InputError(f"{where}: image_hw: expected [height, width] in pixels (positive integers), "
+                         f"got {hw!r}")
+    beams = meta.get("scan_beams")
+    if beams is not None and (_count(beams) is None or beams < 1):
+        raise InputError(f"{where}: scan_beams: expected a positive integer or null, got {beams!r}")
+    camera = meta.get("camera")
+    if camera is not None:
+        from halo_jax.geometry import CameraConfig
+
+        try:
+            CameraConfig.preset(camera)
+        except ValueError as err:
+            raise InputError(f"{where}: camera: {err}") from None
+
+
 def is_episode(path) -> bool:
-    """True when `path` holds a complete episode (its meta.json names our format)."""
+    """True when `path` holds a complete episode (its meta.json names our format).
+
+    Hidden directories never are: they are the temporaries of unfinished writes (`.<name>.tmp-*`,
+    `.<name>.old-*`), even when a complete meta.json already sits inside them."""
+    if Path(path).name.startswith("."):
+        return False
     try:
         meta = json.loads((Path(path) / META_FILE).read_text())
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return False
     return isinstance(meta, dict) and meta.get("format") == FORMAT_NAME
 
@@ -348,35 +400,50 @@ def read_episode(path) -> Episode:
         meta = json.loads(meta_path.read_text())
     except FileNotFoundError:
         raise InputError(f"{meta_path}: missing (not an episode, or an unfinished one)") from None
-    except (OSError, ValueError) as err:
-        raise InputError(f"{meta_path}: unreadable ({err})") from None
+    except (OSError, ValueError, RecursionError) as err:
+        raise InputError(f"{meta_path}: unreadable ({_reason(err)})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
         raise InputError(f"{meta_path}: not a {FORMAT_NAME} meta file")
-    if int(meta.get("version", -1)) > FORMAT_VERSION:
-        raise InputError(f"{meta_path}: format version {meta.get('version')} is newer than "
-                         f"this halo-jax reads ({FORMAT_VERSION})")
+    check_meta(meta, meta_path)
+    t = meta["num_frames"]
 
     def load(name):
+        f = path / name
         try:
-            return np.load(path / name, allow_pickle=False)
+            return np.load(f, allow_pickle=False)
         except FileNotFoundError:
-            raise InputError(f"{path / name}: missing") from None
-        except (OSError, ValueError, EOFError) as err:
-            raise InputError(f"{path / name}: unreadable ({err})") from None
+            raise InputError(f"{f}: missing") from None
+        except _ARRAY_ERRORS as err:
+            raise InputError(f"{f}: unreadable ({_reason(err)})") from None
 
-    odo = load(ODOMETRY_FILE)
-    try:
-        stamps = np.asarray(odo["stamps"], np.float64)
-        pose = np.stack([odo["x"], odo["y"], odo["yaw"]], axis=-1).astype(np.float64)
-        v = np.asarray(odo["v"], np.float64)
-        omega = np.asarray(odo["omega"], np.float64)
-    except (KeyError, ValueError) as err:
-        raise InputError(f"{path / ODOMETRY_FILE}: bad contents ({err})") from None
-    t = int(meta.get("num_frames", stamps.shape[0]))
-    if not (stamps.shape == v.shape == omega.shape == (t,)) or pose.shape != (t, 3):
-        raise InputError(f"{path / ODOMETRY_FILE}: arrays do not have num_frames={t} rows")
+    def arrays(name, keys):
+        """The named arrays of an .npz, read now (a damaged member fails here, not later)."""
+        f = path / name
+        z = load(name)
+        try:
+            with z:
+                return [np.asarray(z[k]) for k in keys]
+        except KeyError as err:
+            raise InputError(f"{f}: bad contents (no array {err})") from None
+        except _ARRAY_ERRORS as err:
+            raise InputError(f"{f}: unreadable ({_reason(err)})") from None
 
-    offsets = np.asarray(load(INDEX_FILE), np.int64)
+    odo_file = path / ODOMETRY_FILE
+    raw = arrays(ODOMETRY_FILE, ("stamps", "x", "y", "yaw", "v", "omega"))
+    for key, a in zip(("stamps", "x", "y", "yaw", "v", "omega"), raw):
+        if a.shape != (t,) or not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+            raise InputError(f"{odo_file}: {key}: expected ({t},) numbers (num_frames={t}), got {a.dtype} {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise InputError(f"{odo_file}: {key}: contains NaN or inf")
+    stamps, x, y, yaw, v, omega = (a.astype(np.float64) for a in raw)
+    if t > 1 and not np.all(np.diff(stamps) > 0):
+        raise InputError(f"{odo_file}: stamps: not strictly increasing")
+    pose = np.stack([x, y, yaw], axis=-1)
+
+    offsets = load(INDEX_FILE)
+    if not isinstance(offsets, np.ndarray) or not np.issubdtype(offsets.dtype, np.integer):
+        raise InputError(f"{path / INDEX_FILE}: expected {t + 1} increasing integer offsets")
+    offsets = offsets.astype(np.int64)
     if offsets.shape != (t + 1,) or offsets[0] != 0 or np.any(np.diff(offsets) <= 0):
         raise InputError(f"{path / INDEX_FILE}: expected {t + 1} increasing offsets")
     try:
@@ -388,15 +455,22 @@ def read_episode(path) -> Episode:
 
     scan = scan_angles = None
     if (path / SCAN_FILE).exists() or meta.get("scan_beams"):
-        sc = load(SCAN_FILE)
-        try:
-            scan = np.asarray(sc["ranges"], np.float32)
-            scan_angles = np.asarray(sc["angles"], np.float32)
-        except KeyError as err:
-            raise InputError(f"{path / SCAN_FILE}: bad contents ({err})") from None
+        scan_file = path / SCAN_FILE
+        scan, scan_angles = arrays(SCAN_FILE, ("ranges", "angles"))
+        for key, a in (("ranges", scan), ("angles", scan_angles)):
+            if not np.issubdtype(a.dtype, np.floating):
+                raise InputError(f"{scan_file}: {key}: expected floats, got {a.dtype}")
+        scan, scan_angles = scan.astype(np.float32), scan_angles.astype(np.float32)
         if scan_angles.ndim != 1 or scan.shape != (t, scan_angles.shape[0]):
-            raise InputError(f"{path / SCAN_FILE}: ranges {scan.shape} / angles "
+            raise InputError(f"{scan_file}: ranges {scan.shape} / angles "
                              f"{scan_angles.shape} do not match {t} frames")
+        if meta.get("scan_beams") is not None and scan_angles.shape[0] != meta["scan_beams"]:
+            raise InputError(f"{scan_file}: {scan_angles.shape[0]} beams, meta.json says "
+                             f"scan_beams={meta['scan_beams']}")
+        if not np.all(np.isfinite(scan_angles)):
+            raise InputError(f"{scan_file}: angles: contains NaN or inf")
+        if np.any(scan < 0) or np.any(scan == -np.inf):
+            raise InputError(f"{scan_file}: ranges: negative ranges")
 
     return Episode(path=path, meta=meta, stamps=stamps, pose=pose, v=v, omega=omega,
                    scan=scan, scan_angles=scan_angles, offsets=offsets)

@@ -22,7 +22,7 @@ A custom map (YAML or JSON) for other robots has the same fields as `TopicMap`::
     scan: /scan                       # LaserScan or PointCloud2, optional
     points: /points                   # PointCloud2 fallback when `scan` is absent, optional
     joy: /joy                         # sensor_msgs/Joy, optional
-    camera: scand_jackal              # a halo_jax.geometry.CameraConfig preset, optional
+    camera: jackal                    # a camera preset: jackal | spot, optional
     points_z_band: [-0.3, 0.5]        # m, cloud points kept for the 2-D scan, optional
 """
 
@@ -85,7 +85,7 @@ JACKAL = TopicMap(
     scan="/velodyne_2dscan",
     points="/velodyne_points",
     joy="/bluetooth_teleop/joy",
-    camera="scand_jackal",
+    camera="jackal",
 )
 
 SPOT = TopicMap(
@@ -96,7 +96,7 @@ SPOT = TopicMap(
     scan="/scan",
     points="/velodyne_points",
     joy="/joystick",
-    camera="scand_spot",
+    camera="spot",
 )
 
 PRESETS: dict[str, TopicMap] = {"jackal": JACKAL, "spot": SPOT}
