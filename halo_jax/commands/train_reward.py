@@ -23,6 +23,8 @@ def add_train_arguments(p) -> None:
     p.add_argument("--val-fraction", type=float, default=0.2, help="share of episodes for validation (paper: 0.2)")
     p.add_argument("--seed", type=int, default=0, help="seed of the split, the init and the batches")
     p.add_argument("--camera", choices=["jackal", "spot"], default="jackal", help="camera preset of the features")
+    p.add_argument("--encoder", default="dinov2_vits14", metavar="NAME",
+                   help="encoder the features were made with (`halo-jax features --encoder`; default dinov2_vits14)")
     p.add_argument("--checkpoint-every", type=int, default=500, help="steps between checkpoints (ours: 500)")
     p.add_argument("--micro-batch", type=int, default=None, metavar="N",
                    help="frames per gradient chunk (default: sized for the CPU, the whole batch on a GPU; 0 = whole batch)")
@@ -49,7 +51,7 @@ def train_config_from_args(args):
             raise InputError(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
     if not args.lr > 0:
         raise InputError(f"--lr: must be > 0, got {args.lr}")
-    model = RewardModelConfig(camera=args.camera)
+    model = RewardModelConfig(camera=args.camera, encoder=args.encoder)
     shrink = {k: v for k, v in (("d_model", args.d_model), ("num_layers", args.layers),
                                 ("num_heads", args.heads), ("mlp_dim", args.mlp_dim)) if v is not None}
     try:
