@@ -317,3 +317,91 @@ def test_extracted_episode_camera_is_a_preset_annotate_reads(bags, tmp_path):
     with pytest.raises(InputError, match=r"meta\.json: camera: unknown camera preset 'husky-cam'"):
         read_episode(ep.path)
     assert str(ep.path) in str(pytest.raises(InputError, read_episode, ep.path).value)
+
+
+def test_camera_and_odometry_on_different_clocks_use_record_time(tmp_path, capsys):
+    # Camera header stamps zero (record time), odometry stamped on a clock 1000 s behind: on
+    # header stamps no frame overlaps odometry. Record time is one clock for both.
+    bag = write_scand_like_bag(tmp_path / "clocks_Jackal.bag", zero_image_stamps=True, seconds=3.0,
+                               image_gap=(9, 9), odom_header_offset_s=-1000.0, record_delay_s=0.01)
+    res = extract_bag(bag, tmp_path / "eps")
+    assert res.clock == "record" and res.episodes
+    assert "/camera/rgb/image_raw/compressed header stamps are zero" in res.clock_note
+    assert "/jackal_velocity_controller/odom header stamps are -1000.010 s off it" in res.clock_note
+    assert "clock: record time (" in res.summary_line()
+    ep = read_episode(tmp_path / "eps" / res.episodes[0])
+    assert ep.meta["clock"]["used"] == "record"
+    # Stamps are record times: drive time + epoch + the 10 ms receive delay.
+    drive_t = ep.stamps - DRIVE_EPOCH_S - 0.01
+    v, w = true_twist(drive_t)
+    np.testing.assert_allclose(ep.v, v, atol=0.05)
+    np.testing.assert_allclose(ep.omega, w, atol=0.02)
+    # Both on header clocks that agree: the header clock stays.
+    same = write_scand_like_bag(tmp_path / "same_Jackal.bag", seconds=3.0, image_gap=(9, 9))
+    assert extract_bag(same, tmp_path / "eps2").clock == "header"
+
+
+def test_bag_without_episode_is_an_error_not_done(tmp_path, capsys):
+    # Odometry that ends before the camera starts: every frame is outside odometry.
+    d = scand_like_drive(seconds=3.0, image_gap=(9, 9))
+    keep = d["odom_stamps"] < DRIVE_EPOCH_S + 0.6
+    d.update(odom_stamps=d["odom_stamps"][keep][:3], poses=d["poses"][keep][:3],
+             body_twists=d["body_twists"][keep][:3])
+    d["image_stamps"] = d["image_stamps"] + 10.0
+    bag = write_bag(tmp_path / "none_Jackal.bag", robot="jackal", **d)
+    out = tmp_path / "eps"
+    assert main(["extract", str(bag), "--out", str(out), "--no-progress"]) == 2
+    cap = capsys.readouterr()
+    assert "0 of 1 bag(s) extracted, 0 episode(s)" in cap.out
+    err = [ln for ln in cap.err.splitlines() if ln.strip()]
+    assert len(err) == 1 and err[0].startswith(f"halo-jax extract: error: {bag}: no episode: 0 of ")
+    assert err[0].count(str(bag)) == 1 and "outside odometry" in err[0]
+    assert not (out / ".halo-extract" / "none_Jackal.json").exists()  # not marked done: a rerun retries
+    assert main(["extract", str(bag), "--out", str(out), "--no-progress"]) == 2
+
+
+def test_corrupt_frames_dropped_counted_and_quiet(tmp_path, capfd):
+    from halo_jax.data.episode import encode_jpeg
+
+    d = scand_like_drive(seconds=3.0, image_gap=(9, 9))
+    jpegs = [encode_jpeg(im) for im in d.pop("images")]
+    bad = {5, 11}
+    frames = [j[: len(j) // 3] + b"\x00" * 50 if i in bad else j for i, j in enumerate(jpegs)]
+    bag = write_bag(tmp_path / "corrupt_Jackal.bag", robot="jackal", jpeg_frames=frames, **d)
+    capfd.readouterr()
+    res = extract_bag(bag, tmp_path / "eps", ExtractConfig(rate_hz=15.0))
+    err = capfd.readouterr().err
+    assert err == ""  # libjpeg's "Corrupt JPEG data" warnings kept off the terminal
+    assert res.undecodable == 2 and res.dropped["undecodable"] == 2
+    assert "2 undecodable" in res.summary_line()
+    from halo_jax.data.features import eval_transform  # noqa: F401 - features would decode them all
+
+    for name in res.episodes:
+        ep = read_episode(tmp_path / "eps" / name)
+        assert ep.meta["bag_counts"]["undecodable"] == 2
+        for i in range(len(ep)):
+            assert ep.image(i).shape == (48, 64, 3)
+    assert sum(len(read_episode(tmp_path / "eps" / n)) for n in res.episodes) == res.kept == len(frames) - 2 - \
+        res.dropped.get("outside odometry", 0) - res.dropped.get("in segments shorter than 2 frames", 0)
+    # Past the documented fraction the bag fails, with bag, topic and time, and nothing is kept.
+    many = [j[:40] if i % 2 else j for i, j in enumerate(jpegs)]
+    bag2 = write_bag(tmp_path / "broken_Jackal.bag", robot="jackal", jpeg_frames=many, **d)
+    with pytest.raises(InputError, match=r"broken_Jackal\.bag: /camera/rgb/image_raw/compressed: \d+ of \d+ "
+                                         r"frames to keep do not decode \(more than 20%\); first at"):
+        extract_bag(bag2, tmp_path / "eps2", ExtractConfig(rate_hz=15.0))
+    assert not list((tmp_path / "eps2").glob("broken*"))
+
+
+def test_auto_detect_error_lists_topics_and_yaml_error_has_line(tmp_path):
+    from halo_jax.data.topics import guess_robot, load_topic_map
+
+    with pytest.raises(InputError, match=r"the bag has /a, /b\); pass --robot"):
+        guess_robot("mystery", {"/b", "/a"})
+    bad = tmp_path / "map.yaml"
+    bad.write_text("image: /cam\nodom: /odom\n  scan: [\n")
+    with pytest.raises(InputError, match=r"map\.yaml: not valid YAML \(line 3, column"):
+        load_topic_map(bad)
+    badj = tmp_path / "map.json"
+    badj.write_text('{"image": "/cam",\n "odom": }')
+    with pytest.raises(InputError, match=r"map\.json: not valid JSON \(line 2, column"):
+        load_topic_map(badj)

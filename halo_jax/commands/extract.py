@@ -35,6 +35,10 @@ def run(args) -> int:
 
     if args.workers is not None and args.workers < 1:
         raise InputError(f"--workers: must be >= 1, got {args.workers}")
+    from pathlib import Path
+
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise InputError(f"--out: {args.out} is not a directory")
     config = ExtractConfig(rate_hz=args.rate)
     bags = find_bags(args.source)
     show = not args.no_progress and sys.stderr.isatty()
@@ -43,7 +47,7 @@ def run(args) -> int:
                            print_line=lambda line: print(line, flush=True))
     failed = [r for r in results if r.status == "error"]
     for r in failed:
-        print(f"halo-jax extract: error: {r.error}", file=sys.stderr)
+        print(f"halo-jax extract: error: {r.bag}: {r.error}", file=sys.stderr)
     done = [r for r in results if r.status != "error"]
     episodes = sum(len(r.episodes) for r in done)
     skipped = sum(r.status == "skipped" for r in done)

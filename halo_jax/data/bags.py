@@ -210,6 +210,25 @@ def image_jpeg(msg, where: str) -> bytes:
     return encode_jpeg(decode_jpeg(data, where=where))
 
 
+def image_jpeg_or_none(msg) -> bytes | None:
+    """`image_jpeg`, or None when the frame does not decode (counted and dropped by extraction).
+
+    Every kept frame is decoded once here, as `halo-jax features` will decode it, so that no
+    frame it would refuse is kept."""
+    from halo_jax.data.episode import quiet_decode
+
+    data = np.asarray(msg.data, dtype=np.uint8).tobytes()
+    if data[:3] == b"\xff\xd8\xff":
+        ok = quiet_decode(data) is not None
+        return data if ok else None
+    im = quiet_decode(data)
+    if im is None:
+        return None
+    from halo_jax.data.episode import encode_jpeg
+
+    return encode_jpeg(im)
+
+
 def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
     """Heading (rotation about z) of a quaternion, rad in (-pi, pi]."""
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))

@@ -153,6 +153,7 @@ def write_bag(
     joy_axes=None,
     joy_buttons=None,
     zero_image_stamps: bool = False,
+    odom_header_offset_s: float = 0.0,
     record_delay_s: float = 0.0,
     storage: str = "sqlite3",
     jpeg_quality: int = 90,
@@ -184,6 +185,8 @@ def write_bag(
         sensor_msgs/Joy on the map's `joy` topic.
       zero_image_stamps: write the images' header stamps as 0 (some drivers do; the reader
         then falls back to the record time).
+      odom_header_offset_s: added to the odometry's header stamps only (not to its record
+        time), s: odometry on another clock than the camera, as some robots record it.
       record_delay_s: receive delay added to every header stamp to give its record time, s.
       storage: ROS 2 storage plugin, "sqlite3" or "mcap".
     """
@@ -240,7 +243,7 @@ def write_bag(
             lambda hdr=hdr, jpg=jpg: msgs.compressed_image(hdr, bytes(jpg)))
     for i, t in enumerate(odom_stamps):
         add(t, tmap.odom, "nav_msgs/msg/Odometry",
-            lambda i=i, t=t: msgs.odometry(_ns(t), poses[i], twist[i]))
+            lambda i=i, t=t: msgs.odometry(_ns(t + odom_header_offset_s), poses[i], twist[i]))
 
     if scan_stamps is not None:
         if tmap.scan is None:
@@ -411,7 +414,8 @@ def scand_like_drive(*, seconds: float = 6.0, image_hz: float = 15.0, odom_hz: f
 
 def write_scand_like_bag(path, *, robot: str = "jackal", ros_version: int = 1,
                          zero_image_stamps: bool = False, record_delay_s: float = 0.01,
-                         storage: str = "sqlite3", **drive_kw) -> Path:
+                         odom_header_offset_s: float = 0.0, storage: str = "sqlite3", **drive_kw) -> Path:
     """`write_bag` of a `scand_like_drive(**drive_kw)` for `robot` as ROS `ros_version`."""
     return write_bag(path, robot=robot, ros_version=ros_version, zero_image_stamps=zero_image_stamps,
-                     record_delay_s=record_delay_s, storage=storage, **scand_like_drive(**drive_kw))
+                     record_delay_s=record_delay_s, odom_header_offset_s=odom_header_offset_s,
+                     storage=storage, **scand_like_drive(**drive_kw))

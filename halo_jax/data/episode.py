@@ -24,6 +24,7 @@ is renamed into place only when complete, so a crash never leaves a half-written
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -126,15 +127,51 @@ class Episode:
             raise InputError(f"{f}: unreadable ({err})") from None
 
 
-def decode_jpeg(data: bytes, *, where: str = "JPEG") -> np.ndarray:
-    """JPEG (or PNG) bytes -> (H, W, 3) uint8 RGB. Raises InputError naming `where` if undecodable."""
+@contextlib.contextmanager
+def _stderr_silenced():
+    """fd 2 to /dev/null for the duration: libjpeg / libpng print warnings ("Corrupt JPEG data:
+    ...") straight to the process's stderr, where they would break the one-line error rule."""
+    import sys
+
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):
+        yield
+        return
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(devnull, 2)
+        finally:
+            os.close(devnull)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def quiet_decode(data: bytes, *, reduced: bool = False) -> np.ndarray | None:
+    """JPEG (or PNG) bytes -> (H, W, 3) uint8 RGB, or None when undecodable; library warnings
+    kept off the terminal. `reduced`: decode at 1/8 size (a validity check; shape not the frame's)."""
     import cv2
 
     buf = np.frombuffer(data, dtype=np.uint8)
-    bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
+    if not buf.size:
+        return None
+    with _stderr_silenced():
+        bgr = cv2.imdecode(buf, cv2.IMREAD_REDUCED_COLOR_8 if reduced else cv2.IMREAD_COLOR)
     if bgr is None:
-        raise InputError(f"{where}: not a decodable image")
+        return None
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def decode_jpeg(data: bytes, *, where: str = "JPEG") -> np.ndarray:
+    """JPEG (or PNG) bytes -> (H, W, 3) uint8 RGB. Raises InputError naming `where` if undecodable."""
+    rgb = quiet_decode(data)
+    if rgb is None:
+        raise InputError(f"{where}: not a decodable image")
+    return rgb
 
 
 def encode_jpeg(image: np.ndarray, *, quality: int = DEFAULT_JPEG_QUALITY) -> bytes:
@@ -422,9 +459,12 @@ def read_episode(path) -> Episode:
         z = load(name)
         try:
             with z:
+                if not hasattr(z, "files"):
+                    raise InputError(f"{f}: bad contents (not an .npz archive)")
+                for k in keys:
+                    if k not in z.files:
+                        raise InputError(f"{f}: bad contents (no array '{k}')")
                 return [np.asarray(z[k]) for k in keys]
-        except KeyError as err:
-            raise InputError(f"{f}: bad contents (no array {err})") from None
         except _ARRAY_ERRORS as err:
             raise InputError(f"{f}: unreadable ({_reason(err)})") from None
 

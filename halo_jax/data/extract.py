@@ -67,6 +67,11 @@ class ExtractConfig:
       scan_beams: beams of the fixed scan ring over [-pi, pi), count (ours: 1 degree).
       cloud_range_min_m: cloud points nearer than this are self-hits and ignored, m (ours).
       min_frames: shorter segments are dropped, frames (ours).
+      clock_tolerance_s: camera and odometry header stamps whose offsets from the bag's record
+        time differ by more than this are on different clocks; the bag is then synchronised on
+        record time, s (ours: far above a driver's receive delay, far below a clock mix-up).
+      max_undecodable_fraction: a bag fails when more than this share of the frames it would
+        keep do not decode; below it they are dropped and counted (ours).
     """
 
     rate_hz: float = 5.0
@@ -76,6 +81,8 @@ class ExtractConfig:
     scan_beams: int = 360
     cloud_range_min_m: float = 0.3
     min_frames: int = 2
+    clock_tolerance_s: float = 1.0
+    max_undecodable_fraction: float = 0.2
 
     def __post_init__(self):
         if not (self.rate_hz > 0 and math.isfinite(self.rate_hz)):
@@ -87,6 +94,10 @@ class ExtractConfig:
                              f"more than the {self.gap_s} s segment gap; use a rate >= {1 / self.gap_s:g} Hz")
         if self.scan_beams < 1 or self.min_frames < 1:
             raise InputError("scan_beams and min_frames must be >= 1")
+        if not self.clock_tolerance_s > 0:
+            raise InputError(f"clock_tolerance_s: must be positive, got {self.clock_tolerance_s}")
+        if not 0 <= self.max_undecodable_fraction < 1:
+            raise InputError(f"max_undecodable_fraction: must be in [0, 1), got {self.max_undecodable_fraction}")
 
 
 @dataclass
@@ -104,6 +115,9 @@ class BagResult:
     scan_missing: int = 0
     scan_topic: str | None = None
     odom_invalid: int = 0  # odometry messages with NaN/inf fields, ignored
+    undecodable: int = 0  # frames that would have been kept but do not decode, dropped
+    clock: str = "header"  # "header": header stamps (record time where zero); "record": record time
+    clock_note: str = ""  # why the record clock was used
     size_bytes: int = 0
     seconds: float = 0.0
     error: str | None = None
@@ -118,8 +132,9 @@ class BagResult:
         scan = (f"; {self.scan_missing} kept frame(s) without a scan within tolerance"
                 if self.scan_topic else "; no scan topic")
         odo = f"; {self.odom_invalid} non-finite odometry message(s) ignored" if self.odom_invalid else ""
+        clock = f"; clock: record time ({self.clock_note})" if self.clock == "record" else ""
         return (f"{self.bag}: {self.robot}, {len(self.episodes)} episode(s), {self.kept} of "
-                f"{self.frames_in_bag} frames kept; dropped: {drops}{scan}{odo}")
+                f"{self.frames_in_bag} frames kept; dropped: {drops}{scan}{odo}{clock}")
 
 
 # ------------------------------------------------------------------------------ pure logic
@@ -321,6 +336,37 @@ def finished_result(bag_path: Path, out: Path) -> BagResult | None:
     return res
 
 
+def _header_offsets(bag, topics: Sequence[str], samples: int = 30, max_messages: int = 2000) -> dict:
+    """Per topic: median (header stamp - record time) s over its first `samples` messages, or
+    None when their header stamps are zero (the reader then uses the record time)."""
+    seen: dict[str, list[float]] = {t: [] for t in topics}
+    zero: Counter = Counter()
+    for n, (topic, rec_ns, msg) in enumerate(bag.messages(topics)):
+        st = msg.header.stamp
+        if int(st.sec) == 0 and int(st.nanosec) == 0:
+            zero[topic] += 1
+        else:
+            seen[topic].append(int(st.sec) + int(st.nanosec) * 1e-9 - rec_ns * 1e-9)
+        if all(len(seen[t]) + zero[t] >= samples for t in topics) or n >= max_messages:
+            break
+    return {t: (float(np.median(seen[t])) if seen[t] else None) for t in topics}
+
+
+def choose_clock(offsets: dict, image: str, odom: str, tolerance_s: float) -> tuple[str, str]:
+    """("header" | "record", why): record time when the camera's and odometry's stamps sit on
+    clocks more than `tolerance_s` apart (a topic with zero header stamps is on record time)."""
+    a, b = offsets.get(image), offsets.get(odom)
+    off_a, off_b = a or 0.0, b or 0.0
+    if abs(off_a - off_b) <= tolerance_s:
+        return "header", ""
+
+    def says(topic, off):
+        return (f"{topic} header stamps are zero" if off is None
+                else f"{topic} header stamps are {off:+.3f} s off it")
+
+    return "record", f"{says(image, a)}, {says(odom, b)}: offset {off_a - off_b:+.3f} s"
+
+
 def extract_bag(bag_path, out, config: ExtractConfig = ExtractConfig(), *, robot: str = "auto",
                 topics_file=None, force: bool = False,
                 progress: Callable[[int], None] | None = None) -> BagResult:
@@ -365,11 +411,23 @@ def extract_bag(bag_path, out, config: ExtractConfig = ExtractConfig(), *, robot
         joy_topic = tmap.joy if tmap.joy in present and info.topics[tmap.joy][0] == bagio.JOY_TYPE else None
         wanted = [t for t in (tmap.image, tmap.odom, scan_topic, joy_topic) if t]
 
+        clock, clock_note = choose_clock(_header_offsets(bag, [tmap.image, tmap.odom]), tmap.image,
+                                         tmap.odom, config.clock_tolerance_s)
+        if clock == "record":
+            def stamp_of(header, rec_ns):
+                return rec_ns * 1e-9
+        else:
+            stamp_of = bagio.stamp_seconds
+
         spill = _Spill(out)
         try:
             where_img = f"{bag_path} {tmap.image}"
-            sel = FrameSelector(config.rate_hz, config.gap_s,
-                                keep=lambda st, m: spill.add(st, bagio.image_jpeg(m, where_img)))
+
+            def keep(st, m):
+                data = bagio.image_jpeg_or_none(m)
+                return None if data is None else spill.add(st, data)
+
+            sel = FrameSelector(config.rate_hz, config.gap_s, keep=keep)
             odo: list[tuple] = []
             scan_t, scan_rows, joy_t, joy_axes, joy_buttons = [], [], [], [], []
             n_images = 0
@@ -378,11 +436,12 @@ def extract_bag(bag_path, out, config: ExtractConfig = ExtractConfig(), *, robot
             for topic, rec_ns, msg in bag.messages(wanted):
                 if topic == tmap.image:
                     n_images += 1
-                    sel.push(bagio.image_stamp(msg, rec_ns), msg)
+                    sel.push(stamp_of(msg.header, rec_ns), msg)
                 elif topic == tmap.odom:
-                    odo.append(bagio.decode_odometry(msg, rec_ns, tmap.twist_frame))
+                    odo.append((stamp_of(msg.header, rec_ns),)
+                               + bagio.decode_odometry(msg, rec_ns, tmap.twist_frame)[1:])
                 elif topic == scan_topic:
-                    scan_t.append(bagio.stamp_seconds(msg.header, rec_ns))
+                    scan_t.append(stamp_of(msg.header, rec_ns))
                     if info.topics[topic][0] == bagio.LASER_TYPE:
                         scan_rows.append(bagio.laser_to_beams(
                             msg.ranges, msg.angle_min, msg.angle_increment, msg.range_min,
@@ -392,8 +451,8 @@ def extract_bag(bag_path, out, config: ExtractConfig = ExtractConfig(), *, robot
                             msg, config.scan_beams, tmap.points_z_band, config.cloud_range_min_m,
                             where=f"{bag_path} {topic}"))
                 elif topic == joy_topic:
-                    st, ax, bt = bagio.decode_joy(msg, rec_ns)
-                    joy_t.append(st)
+                    _, ax, bt = bagio.decode_joy(msg, rec_ns)
+                    joy_t.append(stamp_of(msg.header, rec_ns))
                     joy_axes.append(ax)
                     joy_buttons.append(bt)
                 now = time.perf_counter()
@@ -405,6 +464,14 @@ def extract_bag(bag_path, out, config: ExtractConfig = ExtractConfig(), *, robot
             report(info.size_bytes - reported)
 
             dropped = Counter(sel.dropped)
+            undecodable = sum(k[2] is None for k in kept)
+            if undecodable:
+                if undecodable > config.max_undecodable_fraction * len(kept):
+                    raise InputError(f"{bag_path}: {tmap.image}: {undecodable} of {len(kept)} frames to keep "
+                                     f"do not decode (more than {config.max_undecodable_fraction:.0%}); "
+                                     f"first at {next(k[0] for k in kept if k[2] is None):.3f} s")
+                dropped["undecodable"] += undecodable
+                kept = [k for k in kept if k[2] is not None]
             frame_t = np.array([k[0] for k in kept], np.float64)
             run = np.array([k[1] for k in kept], np.int64)
             spill_ids = np.array([k[2] for k in kept], np.int64)
@@ -450,9 +517,17 @@ def extract_bag(bag_path, out, config: ExtractConfig = ExtractConfig(), *, robot
             if short:
                 dropped[f"in segments shorter than {config.min_frames} frames"] += short
 
+            if not long_enough:
+                drops = ", ".join(f"{n} {why}" for why, n in sorted(dropped.items()) if n) or "none"
+                hint = ""
+                if clock == "header" and dropped.get("outside odometry"):
+                    hint = "; are the camera and odometry stamps on one clock?"
+                raise InputError(f"{bag_path}: no episode: 0 of {n_images} frames of {tmap.image} kept "
+                                 f"(dropped: {drops}){hint}")
             result = BagResult(bag=str(bag_path), stem=stem, status="done", robot=tmap.robot,
                                frames_in_bag=n_images, dropped=dict(dropped), scan_topic=scan_topic,
-                               size_bytes=info.size_bytes, odom_invalid=int(bad_odo.sum()))
+                               size_bytes=info.size_bytes, odom_invalid=int(bad_odo.sum()),
+                               undecodable=int(undecodable), clock=clock, clock_note=clock_note)
             base_meta = {
                 "source": str(bag_path.resolve()), "source_name": bag_path.name,
                 "ros_version": info.ros_version, "robot": tmap.robot, "camera": tmap.camera,
@@ -460,7 +535,9 @@ def extract_bag(bag_path, out, config: ExtractConfig = ExtractConfig(), *, robot
                            "scan_type": info.topics[scan_topic][0] if scan_topic else None,
                            "joy_used": joy_topic},
                 "rate_hz": config.rate_hz, "extract": asdict(config),
-                "bag_counts": {"frames_in_bag": n_images, "dropped": dict(dropped)},
+                "bag_counts": {"frames_in_bag": n_images, "dropped": dict(dropped),
+                               "undecodable": int(undecodable)},
+                "clock": {"used": clock, "why": clock_note},
             }
             # Roll back partial output of an earlier, interrupted run of this bag, then write.
             for old in _existing_segments(out, stem):
@@ -530,7 +607,11 @@ def _run_one(bag, out, config, robot, topics_file, force, progress) -> BagResult
         return extract_bag(bag, out, config, robot=robot, topics_file=topics_file, force=force,
                            progress=progress)
     except InputError as err:
-        return BagResult(bag=str(bag), stem=bagio.bag_stem(bag), status="error", error=str(err))
+        # The summary line and the CLI's error line put the bag in front: keep it out of the reason.
+        reason = str(err)
+        for prefix in (f"{bag}: ", f"{Path(bag)}: "):
+            reason = reason.removeprefix(prefix)
+        return BagResult(bag=str(bag), stem=bagio.bag_stem(bag), status="error", error=reason)
 
 
 def extract_bags(bags: Sequence[Path], out, config: ExtractConfig = ExtractConfig(), *,

@@ -127,6 +127,12 @@ def load_topic_map(path) -> TopicMap:
             data = yaml.safe_load(text)
     except Exception as err:  # noqa: BLE001 - any parser error is the file's fault
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        mark = getattr(err, "problem_mark", None) or getattr(err, "context_mark", None)
+        if mark is not None:  # PyYAML: the first line of its message has no position
+            problem = getattr(err, "problem", None) or first
+            first = f"line {mark.line + 1}, column {mark.column + 1}: {problem}"
+        elif isinstance(err, json.JSONDecodeError):
+            first = f"line {err.lineno}, column {err.colno}: {err.msg}"
         raise InputError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'} "
                          f"({first})") from None
     if not isinstance(data, dict):
@@ -167,5 +173,6 @@ def guess_robot(bag_name: str, topics: set[str]) -> TopicMap:
     present = [m for m in PRESETS.values() if m.image in topics]
     if len(present) == 1:
         return present[0]
+    listed = ", ".join(sorted(topics)) or "no topics"
     raise InputError(f"{bag_name}: cannot tell the robot (no 'Jackal'/'Spot' in the name, and the "
-                     f"topics match no SCAND preset); pass --robot or --topics FILE")
+                     f"topics match no SCAND preset; the bag has {listed}); pass --robot or --topics FILE")
