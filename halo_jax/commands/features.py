@@ -38,8 +38,8 @@ def _episodes(paths) -> list:
     found = []
     for raw in paths:
         path = Path(raw)
-        if is_episode(path):
-            found.append(path)
+        if is_episode(path) or (path / "meta.json").is_file():
+            found.append(path)  # a damaged meta.json is reported by read_episode, naming the field
         elif path.is_dir():
             children = sorted(c for c in path.iterdir() if c.is_dir() and is_episode(c))
             if not children:

@@ -100,8 +100,8 @@ def _read_json(path: Path) -> dict | None:
         obj = json.loads(path.read_text())
     except FileNotFoundError:
         return None
-    except (OSError, ValueError) as err:
-        raise InputError(f"{path}: unreadable ({err})") from None
+    except (OSError, ValueError, RecursionError) as err:
+        raise InputError(f"{path}: unreadable ({str(err)[:160]})") from None
     if not isinstance(obj, dict):
         raise InputError(f"{path}: not a JSON object")
     return obj
@@ -256,9 +256,16 @@ def read_features(episode_dir, expect_encoder: str | None = None) -> tuple[np.nd
         arr = np.load(path, mmap_mode="r", allow_pickle=False)
     except FileNotFoundError:
         raise InputError(f"{path}: missing (features.json says complete)") from None
-    except (OSError, ValueError) as err:
+    except (OSError, ValueError, EOFError) as err:
         raise InputError(f"{path}: unreadable ({err})") from None
-    if list(arr.shape) != list(meta.get("shape", [])) or str(arr.dtype) != meta.get("dtype"):
+    if arr.dtype != np.float16:
+        # The format is float16 (half the disk of float32, DINOv2's own precision is not lost
+        # for a frozen-feature reader); anything else was not written by `write_features`.
+        raise InputError(f"{path}: {arr.dtype} features; expected {DTYPE} (rerun `halo-jax features "
+                         f"{root} --force`)")
+    if arr.ndim != 3 or list(arr.shape) != list(meta.get("shape") or []) or str(arr.dtype) != meta.get("dtype"):
         raise InputError(f"{path}: {arr.dtype} {list(arr.shape)} does not match features.json "
                          f"({meta.get('dtype')} {meta.get('shape')})")
+    if meta.get("num_frames") is not None and meta.get("num_frames") != arr.shape[0]:
+        raise InputError(f"{path}: {arr.shape[0]} rows, features.json says num_frames={meta.get('num_frames')!r}")
     return arr, meta
