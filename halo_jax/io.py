@@ -6,12 +6,17 @@ directory and `os.replace`s it, removing the temporary on any failure.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import re
+import shutil
 import tempfile
+import uuid
 from pathlib import Path
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "write_jsonl", "save_figure"]
+__all__ = ["atomic_write_bytes", "atomic_write_text", "write_jsonl", "save_figure", "atomic_save_npy",
+           "temp_dir_beside", "remove_stale_temporaries", "locked", "Busy"]
 
 
 def atomic_write_bytes(path, data: bytes, *, fsync: bool = False) -> Path:
@@ -54,3 +59,81 @@ def save_figure(fig, path, *, dpi: int = 90, close: bool = True, **savefig_kwarg
 
         plt.close(fig)
     return atomic_write_bytes(path, buf.getvalue())
+
+
+def atomic_save_npy(path, array) -> Path:
+    """`np.save` to `path` atomically (a unique temporary beside it, 0644, removed on failure)."""
+    import io
+
+    import numpy as np
+
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(array), allow_pickle=False)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def temp_dir_beside(path, tag: str = "tmp") -> Path:
+    """A fresh hidden directory `.<name>.<tag>-<pid>-<random>` beside `path` (same filesystem, so
+    a rename into place is atomic). The pid in the name lets `remove_stale_temporaries` tell a
+    crashed writer's leftovers from a live writer's."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.{tag}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    os.chmod(tmp, 0o755)
+    return tmp
+
+
+_TEMP_NAME = re.compile(r"\..+\.(?:tmp|old)-(\d+)-[0-9a-f]{8}")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def remove_stale_temporaries(directory) -> list[Path]:
+    """Remove the `temp_dir_beside` directories (and files) in `directory` whose writer process
+    is gone (killed mid-write); returns what was removed. Live writers' temporaries are kept."""
+    removed = []
+    directory = Path(directory)
+    if not directory.is_dir():
+        return removed
+    for child in directory.iterdir():
+        m = _TEMP_NAME.fullmatch(child.name)
+        if not m or int(m.group(1)) == os.getpid() or _alive(int(m.group(1))):
+            continue
+        if child.is_dir() and not child.is_symlink():
+            shutil.rmtree(child, ignore_errors=True)
+        else:
+            child.unlink(missing_ok=True)
+        removed.append(child)
+    return removed
+
+
+class Busy(Exception):
+    """`locked(path)` found the lock held by another process."""
+
+
+@contextlib.contextmanager
+def locked(path, *, wait: bool = False):
+    """Hold an exclusive `fcntl.flock` on the directory `path` (no lock file is created).
+
+    Raises `Busy` at once when another process holds it, unless `wait`. The lock goes with the
+    process, so a killed holder never leaves it stuck."""
+    import fcntl
+
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+        except BlockingIOError:
+            raise Busy(str(path)) from None
+        yield
+    finally:
+        os.close(fd)  # closing releases the lock

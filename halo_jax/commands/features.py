@@ -38,7 +38,7 @@ def _episodes(paths) -> list:
     found = []
     for raw in paths:
         path = Path(raw)
-        if is_episode(path) or (path / "meta.json").is_file():
+        if is_episode(path) or (not path.name.startswith(".") and (path / "meta.json").is_file()):
             found.append(path)  # a damaged meta.json is reported by read_episode, naming the field
         elif path.is_dir():
             children = sorted(c for c in path.iterdir() if c.is_dir() and is_episode(c))

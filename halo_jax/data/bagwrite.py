@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import uuid
 from pathlib import Path
 from typing import Sequence
 
@@ -282,8 +281,9 @@ def write_bag(
                 lambda i=i, t=t: msgs.joy(_ns(t), axes[i], buttons[i]))
 
     events.sort(key=lambda e: e[0])
-    tmp_parent = path.parent / f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    tmp_parent.mkdir(parents=True)
+    from halo_jax.io import temp_dir_beside
+
+    tmp_parent = temp_dir_beside(path, "tmp")
     tmp = tmp_parent / path.name
     try:
         if ros_version == 1:

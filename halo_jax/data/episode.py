@@ -215,11 +215,9 @@ def _json_default(o):
 
 def atomic_directory(path: Path) -> Path:
     """A fresh hidden temporary directory beside `path` (same filesystem, so rename is atomic)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
-    return tmp
+    from halo_jax.io import temp_dir_beside
+
+    return temp_dir_beside(path, "tmp")
 
 
 def commit_directory(tmp: Path, path: Path, *, overwrite: bool) -> None:

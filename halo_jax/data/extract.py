@@ -37,7 +37,6 @@ import re
 import shutil
 import tempfile
 import time
-import uuid
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -49,6 +48,7 @@ from halo_jax.data import bags as bagio
 from halo_jax.data.episode import write_episode
 from halo_jax.data.topics import TopicMap, guess_robot, load_topic_map, preset
 from halo_jax.errors import InputError
+from halo_jax.io import Busy, atomic_write_text, locked, remove_stale_temporaries
 
 RECORD_DIR = ".halo-extract"
 
@@ -578,10 +578,7 @@ def extract_bag(bag_path, out, config: ExtractConfig = ExtractConfig(), *, robot
 
 
 def _write_record(path: Path, result: BagResult) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
-    tmp.write_text(json.dumps(asdict(result), indent=2) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(asdict(result), indent=2) + "\n", fsync=True)
 
 
 # ------------------------------------------------------------------------------ many bags
@@ -642,6 +639,25 @@ def extract_bags(bags: Sequence[Path], out, config: ExtractConfig = ExtractConfi
         except OSError:
             sizes[b] = 0
     out.mkdir(parents=True, exist_ok=True)
+    try:
+        with locked(out):
+            # Under the lock no other extract writes here: temporaries of killed runs can go.
+            for d in (out, out / RECORD_DIR):
+                remove_stale_temporaries(d)
+            return _extract_locked(bags, out, config, sizes, robot=robot, topics_file=topics_file,
+                                   force=force, workers=workers, show_progress=show_progress,
+                                   print_line=print_line)
+    except Busy:
+        raise InputError(f"--out: {out} is in use by another `halo-jax extract`; wait for it to "
+                         f"finish (or use another --out)") from None
+
+
+def _extract_locked(bags, out, config, sizes, *, robot, topics_file, force, workers, show_progress,
+                    print_line) -> list[BagResult]:
+    from rich.console import Console
+    from rich.progress import (BarColumn, DownloadColumn, Progress, TextColumn,
+                               TimeRemainingColumn, TransferSpeedColumn)
+
     workers = workers or min(len(bags), os.cpu_count() or 1, 4)
     workers = max(1, min(workers, len(bags)))
     results: dict[Path, BagResult] = {}

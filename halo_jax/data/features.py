@@ -87,12 +87,9 @@ def transformed_camera(camera, transform: EvalTransform = EvalTransform()):
 
 
 def _write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    from halo_jax.io import atomic_write_text
+
+    atomic_write_text(path, json.dumps(obj, indent=1), fsync=True)
 
 
 def _read_json(path: Path) -> dict | None:
@@ -128,14 +125,40 @@ def write_features(episode, encoder, *, batch: int = 8, transform: EvalTransform
                    force: bool = False, on_frames: Callable[[int], None] | None = None) -> dict:
     """Encode every frame of `episode` (a path or an Episode) into `features.npy`; returns the meta.
 
+    Holds an exclusive lock on the episode directory while it works: a second writer of the same
+    episode (another `halo-jax features`) is refused with one line instead of sharing the files.
+    See `_write_features` for the rest.
+    """
+    from halo_jax.data.episode import Episode, read_episode
+    from halo_jax.io import Busy, locked
+
+    ep = episode if isinstance(episode, Episode) else read_episode(episode)
+    try:
+        with locked(ep.path):
+            _remove_stale_writes(Path(ep.path))
+            return _write_features(ep, encoder, batch=batch, transform=transform, force=force,
+                                   on_frames=on_frames)
+    except Busy:
+        raise InputError(f"{ep.path}: another `halo-jax features` is writing this episode's features; "
+                         f"wait for it to finish") from None
+
+
+def _remove_stale_writes(root: Path) -> None:
+    """Temporaries of a killed writer's atomic JSON writes (`.features*.tmp`): under the lock,
+    no live writer owns one."""
+    for p in root.glob(".features*.tmp"):
+        p.unlink(missing_ok=True)
+
+
+def _write_features(ep, encoder, *, batch: int, transform: EvalTransform, force: bool,
+                    on_frames: Callable[[int], None] | None) -> dict:
+    """Encode every frame of `ep` into `features.npy` (the lock held); returns the meta.
+
     Resumes an interrupted run with the same encoder, weights and transform; skips an episode
     whose complete features already match. Complete features of another encoder are replaced
     only with `force`. `on_frames(n)` is called after each batch with the number of frames done.
     Frames are padded to full batches so the encoder compiles once.
     """
-    from halo_jax.data.episode import Episode, read_episode
-
-    ep = episode if isinstance(episode, Episode) else read_episode(episode)
     if batch < 1:
         raise InputError(f"--batch: must be >= 1, got {batch}")
     root = Path(ep.path)
@@ -219,15 +242,10 @@ def write_features(episode, encoder, *, batch: int = 8, transform: EvalTransform
     del mm
 
     meta = {**want, "complete": True}
-    tmp_meta = root / f".{META_FILE}.tmp"
-    with open(tmp_meta, "w") as f:
-        json.dump(meta, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
     # Order: old meta out, data in, new meta in. A kill between leaves "no meta" (= incomplete).
     meta_path.unlink(missing_ok=True)
     os.replace(partial, final)
-    os.replace(tmp_meta, meta_path)
+    _write_json(meta_path, meta)
     progress_path.unlink(missing_ok=True)
     return meta
 
