@@ -24,3 +24,35 @@ def test_failed_write_keeps_the_old_file(tmp_path):
         atomic_write_bytes(p, "not bytes")  # fails inside the write
     assert p.read_text() == "kept"
     assert [x.name for x in tmp_path.iterdir()] == ["a.txt"]
+
+
+def test_temp_dirs_stale_removal_and_lock(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    from halo_jax.io import Busy, atomic_save_npy, locked, remove_stale_temporaries, temp_dir_beside
+
+    atomic_save_npy(tmp_path / "a.npy", np.arange(3))
+    assert np.load(tmp_path / "a.npy").tolist() == [0, 1, 2]
+    assert stat.S_IMODE((tmp_path / "a.npy").stat().st_mode) == 0o644
+    mine = temp_dir_beside(tmp_path / "ep")
+    assert mine.name.startswith(f".ep.tmp-{os.getpid()}-") and mine != temp_dir_beside(tmp_path / "ep")
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f".ep.old-{dead.pid}-deadbeef"
+    stale.mkdir()
+    (stale / "meta.json").write_text("{}")
+    keep = tmp_path / f".notours-{dead.pid}"
+    keep.mkdir()
+    assert remove_stale_temporaries(tmp_path) == [stale]
+    assert mine.exists() and keep.exists() and not stale.exists()
+    with locked(tmp_path):
+        r = subprocess.run([sys.executable, "-c", "import sys\nfrom halo_jax.io import locked, Busy\n"
+                            "try:\n    with locked(sys.argv[1]): print('got')\nexcept Busy: print('busy')",
+                            str(tmp_path)], capture_output=True, text=True)
+        assert r.stdout.strip() == "busy", r.stderr
+    with locked(tmp_path):  # released: taken again at once
+        pass
