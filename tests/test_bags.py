@@ -237,3 +237,54 @@ def test_ros2_mcap_storage(tmp_path):
         assert bag.info.ros_version == 2
         assert bag.info.topics[SPOT.odom][0] == "nav_msgs/msg/Odometry"
         assert len(list(bag.messages([SPOT.image]))) == bag.info.topics[SPOT.image][1] > 0
+
+
+@pytest.mark.parametrize("encoding", ["rgb8", "bgr8", "rgba8", "bgra8", "mono8", "mono16", "bayer_rggb8",
+                                      "bayer_bggr8", "bayer_gbrg8", "bayer_grbg8"])
+def test_raw_images_extract_like_compressed(tmp_path, encoding):
+    """Raw sensor_msgs/Image frames of every supported encoding, written by our bag writer, come out
+    of extraction as the frames that went in (JPEG-stored; mono as luma; Bayer demosaiced)."""
+    import json
+
+    from halo_jax.data import read_episode
+    from halo_jax.data.bagwrite import mono, scand_like_drive, write_bag
+    from halo_jax.data.extract import extract_bag
+
+    d = scand_like_drive(seconds=2.0, image_gap=(9, 9))
+    # Smooth colour ramps with distinct R, G and B, so a channel swap or a wrong Bayer phase shows.
+    yy, xx = np.mgrid[0:48, 0:64]
+    frame = np.stack([xx * 4, yy * 5, 255 - xx * 3], -1).clip(0, 255).astype(np.uint8)
+    d["images"] = [frame] * len(d["images"])
+    for k in [k for k in d if k.startswith(("scan_", "joy_"))]:
+        d.pop(k)
+    topics = tmp_path / "raw.json"
+    topics.write_text(json.dumps({"robot": "rawcam", "image": "/cam/image_raw", "odom": "/odom",
+                                  "camera": "jackal"}))
+    from halo_jax.data.topics import load_topic_map
+
+    bag = write_bag(tmp_path / "raw.bag", robot=load_topic_map(topics), image_encoding=encoding, **d)
+    res = extract_bag(bag, tmp_path / "eps", topics_file=topics)
+    assert res.status == "done" and res.kept > 0 and res.undecodable == 0
+    got = read_episode(tmp_path / "eps" / res.episodes[0]).image(0).astype(float)
+    want = np.repeat(mono(frame)[..., None], 3, -1) if encoding.startswith("mono") else frame
+    tol = 12.0 if encoding.startswith("bayer") else 3.0  # demosaicing blurs; JPEG q90 otherwise
+    assert np.abs(got - want).mean() < tol, np.abs(got - want).mean()
+    # The channels are in order: red grows left to right, green top to bottom.
+    if not encoding.startswith("mono"):
+        assert got[:, -8:, 0].mean() > got[:, :8, 0].mean() + 100
+        assert got[-8:, :, 1].mean() > got[:8, :, 1].mean() + 100
+
+
+def test_raw_image_bad_encoding_and_short_data():
+    from types import SimpleNamespace
+
+    from halo_jax.data.bags import raw_image_rgb
+
+    msg = SimpleNamespace(encoding="yuv422", height=2, width=2, step=4, is_bigendian=0, data=np.zeros(8, np.uint8))
+    with pytest.raises(InputError, match=r"cam: raw image encoding 'yuv422' is not supported; supported: rgb8"):
+        raw_image_rgb(msg, "cam")
+    short = SimpleNamespace(encoding="rgb8", height=2, width=2, step=6, is_bigendian=0, data=np.zeros(11, np.uint8))
+    assert raw_image_rgb(short) is None
+    big = SimpleNamespace(encoding="mono16", height=1, width=2, step=4, is_bigendian=1,
+                          data=np.array([0x12, 0x34, 0xff, 0x00], np.uint8))
+    np.testing.assert_array_equal(raw_image_rgb(big)[0, :, 0], [0x12, 0xff])

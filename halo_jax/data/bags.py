@@ -8,7 +8,8 @@ one `InputError` line naming the bag.
 The decoders turn deserialised messages into plain numbers:
 
 - `image_stamp` / `image_jpeg`: sensor_msgs/CompressedImage -> header stamp s (the record time
-  when the header is zero), JPEG bytes (PNG frames are re-encoded as JPEG).
+  when the header is zero), JPEG bytes (PNG frames are re-encoded as JPEG); `raw_image_rgb`:
+  raw sensor_msgs/Image (RAW_ENCODINGS) -> RGB, stored as JPEG by extraction.
 - `decode_odometry`: nav_msgs/Odometry -> (stamp, x, y, yaw, v, omega) with the twist rotated
   into the body frame when the topic publishes it in the world frame (SCAND's Spot).
 - `laser_to_beams` / `cloud_to_beams`: sensor_msgs/LaserScan or PointCloud2 -> ranges on a
@@ -30,7 +31,17 @@ import numpy as np
 
 from halo_jax.errors import InputError
 
-IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage",)
+IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
+RAW_IMAGE_TYPE = "sensor_msgs/msg/Image"
+
+# Raw sensor_msgs/Image encodings read: channels and bytes per channel. Bayer patterns map to
+# OpenCV's names shifted by one row, as cv_bridge maps them (OpenCV names the pattern of the
+# second row's first two pixels).
+RAW_ENCODINGS = {"rgb8": (3, 1), "bgr8": (3, 1), "rgba8": (4, 1), "bgra8": (4, 1), "mono8": (1, 1),
+                 "mono16": (1, 2), "bayer_rggb8": (1, 1), "bayer_bggr8": (1, 1), "bayer_gbrg8": (1, 1),
+                 "bayer_grbg8": (1, 1)}
+_BAYER_TO_CV = {"bayer_rggb8": "COLOR_BayerBG2RGB", "bayer_bggr8": "COLOR_BayerRG2RGB",
+                "bayer_gbrg8": "COLOR_BayerGR2RGB", "bayer_grbg8": "COLOR_BayerGB2RGB"}
 ODOM_TYPES = ("nav_msgs/msg/Odometry",)
 LASER_TYPE = "sensor_msgs/msg/LaserScan"
 CLOUD_TYPE = "sensor_msgs/msg/PointCloud2"
@@ -210,23 +221,58 @@ def image_jpeg(msg, where: str) -> bytes:
     return encode_jpeg(decode_jpeg(data, where=where))
 
 
-def image_jpeg_or_none(msg) -> bytes | None:
+def raw_image_rgb(msg, where: str = "Image") -> np.ndarray | None:
+    """sensor_msgs/Image -> (H, W, 3) uint8 RGB; None when the data is shorter than its header
+    says (a damaged frame). An encoding not in RAW_ENCODINGS raises InputError naming `where`.
+
+    rgba8/bgra8 lose alpha; mono8 is repeated into three channels; mono16 keeps its high byte
+    (value / 256, big- or little-endian as the message says); Bayer 8-bit patterns are
+    demosaiced with OpenCV's bilinear method."""
+    enc = str(msg.encoding).strip().lower()
+    if enc not in RAW_ENCODINGS:
+        raise InputError(f"{where}: raw image encoding {msg.encoding!r} is not supported; supported: "
+                         f"{', '.join(RAW_ENCODINGS)}")
+    ch, nbytes = RAW_ENCODINGS[enc]
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    data = np.asarray(msg.data, dtype=np.uint8)
+    row = w * ch * nbytes
+    if h < 1 or w < 1 or step < row or data.size < h * step:
+        return None
+    rows = data[: h * step].reshape(h, step)[:, :row]
+    if nbytes == 2:
+        px = rows.copy().view(">u2" if msg.is_bigendian else "<u2").reshape(h, w)
+        rgb = np.repeat((px >> 8).astype(np.uint8)[..., None], 3, axis=-1)
+    else:
+        px = rows.reshape(h, w, ch)
+        if enc in ("rgb8", "rgba8"):
+            rgb = px[..., :3]
+        elif enc in ("bgr8", "bgra8"):
+            rgb = px[..., 2::-1]
+        elif enc == "mono8":
+            rgb = np.repeat(px, 3, axis=-1)
+        else:
+            import cv2
+
+            rgb = cv2.cvtColor(np.ascontiguousarray(px[..., 0]), getattr(cv2, _BAYER_TO_CV[enc]))
+    return np.ascontiguousarray(rgb)
+
+
+def image_jpeg_or_none(msg, where: str = "Image") -> bytes | None:
     """`image_jpeg`, or None when the frame does not decode (counted and dropped by extraction).
 
     Every kept frame is decoded once here, as `halo-jax features` will decode it, so that no
     frame it would refuse is kept."""
-    from halo_jax.data.episode import quiet_decode
+    from halo_jax.data.episode import encode_jpeg, quiet_decode
 
+    if hasattr(msg, "encoding"):  # raw sensor_msgs/Image: stored as JPEG, like compressed frames
+        rgb = raw_image_rgb(msg, where)
+        return None if rgb is None else encode_jpeg(rgb)
     data = np.asarray(msg.data, dtype=np.uint8).tobytes()
     if data[:3] == b"\xff\xd8\xff":
         ok = quiet_decode(data) is not None
         return data if ok else None
     im = quiet_decode(data)
-    if im is None:
-        return None
-    from halo_jax.data.episode import encode_jpeg
-
-    return encode_jpeg(im)
+    return None if im is None else encode_jpeg(im)
 
 
 def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:

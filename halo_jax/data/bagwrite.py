@@ -77,6 +77,13 @@ class _Msgs:
             header=self.header(stamp_ns, FRAME_IDS["image"], "image"), format="jpeg",
             data=np.frombuffer(jpeg, dtype=np.uint8).copy())
 
+    def raw_image(self, stamp_ns: int, rgb: np.ndarray, encoding: str):
+        data, step = raw_image_bytes(rgb, encoding)
+        return self.T["sensor_msgs/msg/Image"](
+            header=self.header(stamp_ns, FRAME_IDS["image"], "image"), height=rgb.shape[0],
+            width=rgb.shape[1], encoding=encoding, is_bigendian=0, step=step,
+            data=np.frombuffer(data, np.uint8).copy())
+
     def odometry(self, stamp_ns: int, pose, twist_xy_w):
         T = self.T
         x, y, yaw = (float(p) for p in pose)
@@ -130,6 +137,45 @@ class _Msgs:
             axes=np.asarray(axes, np.float32), buttons=np.asarray(buttons, np.int32))
 
 
+#: Raw encodings `write_bag(image_encoding=...)` writes (all those extraction reads).
+RAW_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "mono16", "bayer_rggb8", "bayer_bggr8",
+                 "bayer_gbrg8", "bayer_grbg8")
+
+
+def mono(rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 RGB -> (H, W) uint8 luma (ITU-R BT.601 weights, as OpenCV's RGB2GRAY)."""
+    y = rgb.astype(np.float64) @ np.array([0.299, 0.587, 0.114])
+    return np.clip(np.rint(y), 0, 255).astype(np.uint8)
+
+
+def raw_image_bytes(rgb: np.ndarray, encoding: str) -> tuple[bytes, int]:
+    """(H, W, 3) uint8 RGB -> (data, step) of a sensor_msgs/Image in `encoding` (little-endian).
+
+    mono8/mono16 store the luma (mono16: luma * 257, the full 16-bit range); bayer_XXXX8 keep, per
+    pixel, the channel the 2x2 pattern XXXX names (row-major: rggb = R G / G B)."""
+    rgb = np.asarray(rgb, np.uint8)
+    h, w, _ = rgb.shape
+    if encoding == "rgb8":
+        px = rgb
+    elif encoding == "bgr8":
+        px = rgb[..., ::-1]
+    elif encoding in ("rgba8", "bgra8"):
+        px = np.concatenate([rgb if encoding == "rgba8" else rgb[..., ::-1], np.full((h, w, 1), 255, np.uint8)], -1)
+    elif encoding == "mono8":
+        px = mono(rgb)
+    elif encoding == "mono16":
+        px = (mono(rgb).astype("<u2") * 257).astype("<u2")
+    elif encoding.startswith("bayer_") and encoding[6:10] in ("rggb", "bggr", "gbrg", "grbg"):
+        pattern = encoding[6:10]
+        idx = np.array(["rgb".index(c) for c in pattern]).reshape(2, 2)
+        yy, xx = np.mgrid[0:h, 0:w]
+        px = np.take_along_axis(rgb, idx[yy % 2, xx % 2][..., None], axis=-1)[..., 0]
+    else:
+        raise InputError(f"image_encoding: {encoding!r} not one of {', '.join(RAW_ENCODINGS)}")
+    px = np.ascontiguousarray(px)
+    return px.tobytes(), px.nbytes // h
+
+
 def write_bag(
     path,
     *,
@@ -156,6 +202,7 @@ def write_bag(
     record_delay_s: float = 0.0,
     storage: str = "sqlite3",
     jpeg_quality: int = 90,
+    image_encoding: str | None = None,
 ) -> Path:
     """Write a bag with a robot's SCAND topics and return its path.
 
@@ -188,6 +235,8 @@ def write_bag(
         time), s: odometry on another clock than the camera, as some robots record it.
       record_delay_s: receive delay added to every header stamp to give its record time, s.
       storage: ROS 2 storage plugin, "sqlite3" or "mcap".
+      image_encoding: write `images` as raw sensor_msgs/Image in this encoding (RAW_ENCODINGS)
+        instead of CompressedImage JPEGs; the map's image topic carries them.
     """
     from rosbags.rosbag2 import StoragePlugin
 
@@ -207,7 +256,13 @@ def write_bag(
     n = image_stamps.shape[0]
     if (images is None) == (jpeg_frames is None):
         raise InputError("write_bag: pass exactly one of images= or jpeg_frames=")
-    if images is not None:
+    if image_encoding is not None:
+        if images is None:
+            raise InputError("image_encoding: raw images need images=, not jpeg_frames=")
+        if image_encoding not in RAW_ENCODINGS:
+            raise InputError(f"image_encoding: {image_encoding!r} not one of {', '.join(RAW_ENCODINGS)}")
+        jpeg_frames = list(images)  # raw frames, encoded per message below
+    elif images is not None:
         from halo_jax.data.episode import encode_jpeg
 
         jpeg_frames = [encode_jpeg(im, quality=jpeg_quality) for im in images]
@@ -238,8 +293,12 @@ def write_bag(
 
     for t, jpg in zip(image_stamps, jpeg_frames):
         hdr = 0 if zero_image_stamps else _ns(t)
-        add(t, tmap.image, "sensor_msgs/msg/CompressedImage",
-            lambda hdr=hdr, jpg=jpg: msgs.compressed_image(hdr, bytes(jpg)))
+        if image_encoding is not None:
+            add(t, tmap.image, "sensor_msgs/msg/Image",
+                lambda hdr=hdr, im=jpg: msgs.raw_image(hdr, np.asarray(im, np.uint8), image_encoding))
+        else:
+            add(t, tmap.image, "sensor_msgs/msg/CompressedImage",
+                lambda hdr=hdr, jpg=jpg: msgs.compressed_image(hdr, bytes(jpg)))
     for i, t in enumerate(odom_stamps):
         add(t, tmap.odom, "nav_msgs/msg/Odometry",
             lambda i=i, t=t: msgs.odometry(_ns(t + odom_header_offset_s), poses[i], twist[i]))

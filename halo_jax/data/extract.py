@@ -403,7 +403,7 @@ def extract_bag(bag_path, out, config: ExtractConfig = ExtractConfig(), *, robot
                                  f"{', '.join(sorted(present)) or 'no topics'})")
             if info.topics[topic][0] not in types:
                 raise InputError(f"{bag_path}: {role} topic {topic} has type {info.topics[topic][0]}, "
-                                 f"expected {types[0]}")
+                                 f"expected {' or '.join(types)}")
             if info.topics[topic][1] == 0:
                 raise InputError(f"{bag_path}: {role} topic {topic} has no messages")
         scan_topic = next((t for t in (tmap.scan, tmap.points) if t and t in present
@@ -424,7 +424,7 @@ def extract_bag(bag_path, out, config: ExtractConfig = ExtractConfig(), *, robot
             where_img = f"{bag_path} {tmap.image}"
 
             def keep(st, m):
-                data = bagio.image_jpeg_or_none(m)
+                data = bagio.image_jpeg_or_none(m, where_img)
                 return None if data is None else spill.add(st, data)
 
             sel = FrameSelector(config.rate_hz, config.gap_s, keep=keep)

@@ -16,7 +16,7 @@ Scans: Jackal `/velodyne_2dscan` (LaserScan), else `/velodyne_points` (PointClou
 A custom map (YAML or JSON) for other robots has the same fields as `TopicMap`::
 
     robot: my_robot
-    image: /front/compressed          # sensor_msgs/CompressedImage (required)
+    image: /front/compressed          # sensor_msgs/CompressedImage or raw Image (required)
     odom: /odometry/filtered          # nav_msgs/Odometry (required)
     twist_frame: body                 # body | world: the frame of odom's twist
     scan: /scan                       # LaserScan or PointCloud2, optional
@@ -41,7 +41,7 @@ class TopicMap:
 
     Attributes:
       robot: a name recorded in each episode's meta.json.
-      image: sensor_msgs/CompressedImage topic (required).
+      image: sensor_msgs/CompressedImage or raw sensor_msgs/Image topic (required).
       odom: nav_msgs/Odometry topic (required).
       twist_frame: "body" if odom's twist is in the robot frame (Jackal), "world" if it is in
         the odometry frame and must be rotated by the pose's yaw (SCAND's Spot).
