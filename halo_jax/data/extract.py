@@ -58,9 +58,9 @@ class ExtractConfig:
     """Extraction settings.
 
     Attributes:
-      rate_hz: frames per second kept, Hz (default 5: issue 3's spec; HALO annotates scenes at
+      rate_hz: frames per second kept, Hz (default 5, ours: HALO annotates scenes at
         a few Hz, a higher rate only repeats near-identical frames).
-      gap_s: a gap between frames, or in odometry, longer than this splits segments, s (issue 3).
+      gap_s: a gap between frames, or in odometry, longer than this splits segments, s (ours).
       scan_tolerance_s: the nearest scan must be this close to a frame, s (ours: one period of
         a 10 Hz LiDAR).
       joy_tolerance_s: the same for the joystick, s (ours).
