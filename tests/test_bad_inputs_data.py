@@ -87,6 +87,24 @@ def _frame_bytes(ep):
     (ep / "frames.jpg").write_bytes(bytes(data))
 
 
+def _garble_npy_header(f):
+    """Unbalanced brackets in the .npy header (NumPy's parser raises tokenize.TokenError)."""
+    data = bytearray(f.read_bytes())
+    end = data.index(b"}")
+    data[end] = ord(" ")
+    data[data.index(b")")] = ord(" ")
+    f.write_bytes(bytes(data))
+
+
+def _zip_method(f, method):
+    """Claim an unknown compression method for the first member (zipfile: NotImplementedError)."""
+    data = bytearray(f.read_bytes())
+    data[8:10] = method.to_bytes(2, "little")  # local file header: compression method
+    central = data.index(b"PK\x01\x02")
+    data[central + 10:central + 12] = method.to_bytes(2, "little")
+    f.write_bytes(bytes(data))
+
+
 # (id, damage(ep), regex the one stderr line must match)
 EPISODE_CASES = [
     ("num_frames-string", lambda ep: _meta(ep, num_frames="ten"), r"meta\.json: num_frames: .*'ten'"),
@@ -127,6 +145,8 @@ EPISODE_CASES = [
     ("index-float", lambda ep: np.save(ep / "frames.idx.npy", np.load(ep / "frames.idx.npy").astype(float)),
      r"frames\.idx\.npy: expected 5 increasing integer offsets"),
     ("index-truncated", _truncate("frames.idx.npy"), r"frames\.idx\.npy: unreadable"),
+    ("index-garbled-header", lambda ep: _garble_npy_header(ep / "frames.idx.npy"), r"frames\.idx\.npy: unreadable"),
+    ("odometry-unknown-compression", lambda ep: _zip_method(ep / "odometry.npz", 99), r"odometry\.npz: unreadable"),
     ("frames-truncated", _truncate("frames.jpg", 0.9), r"frames\.jpg: \d+ bytes, index expects"),
     ("frame-undecodable", _frame_bytes, r"frames\.jpg frame 1: not a decodable image"),
 ]

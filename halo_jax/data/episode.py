@@ -28,6 +28,7 @@ import contextlib
 import json
 import os
 import shutil
+import tokenize
 import uuid
 import zipfile
 import zlib
@@ -362,8 +363,11 @@ def write_episode(
     return path
 
 
-# What a damaged .npy / .npz raises in NumPy: a truncated zip, a bad member, a short array.
-_ARRAY_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error)
+# What a damaged .npy / .npz raises in NumPy: a truncated zip, a bad member, a short array, an
+# unknown zip compression method, a garbled .npy header (parsed with tokenize / ast).
+ARRAY_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, NotImplementedError,
+                SyntaxError, tokenize.TokenError, MemoryError)
+_ARRAY_ERRORS = ARRAY_ERRORS
 
 
 def _reason(err: BaseException) -> str:

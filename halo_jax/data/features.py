@@ -32,6 +32,7 @@ from typing import Callable
 
 import numpy as np
 
+from halo_jax.data.episode import ARRAY_ERRORS
 from halo_jax.errors import InputError
 
 FEATURES_FILE = "features.npy"
@@ -113,7 +114,7 @@ def _identity(meta: dict) -> tuple:
 def _open_partial(path: Path, shape: tuple[int, ...]) -> np.memmap | None:
     try:
         mm = np.lib.format.open_memmap(path, mode="r+")
-    except (OSError, ValueError):
+    except ARRAY_ERRORS:
         return None
     if mm.shape != shape or mm.dtype != np.float16:
         del mm
@@ -274,8 +275,8 @@ def read_features(episode_dir, expect_encoder: str | None = None) -> tuple[np.nd
         arr = np.load(path, mmap_mode="r", allow_pickle=False)
     except FileNotFoundError:
         raise InputError(f"{path}: missing (features.json says complete)") from None
-    except (OSError, ValueError, EOFError) as err:
-        raise InputError(f"{path}: unreadable ({err})") from None
+    except ARRAY_ERRORS as err:
+        raise InputError(f"{path}: unreadable ({str(err).strip()[:160] or type(err).__name__})") from None
     if arr.dtype != np.float16:
         # The format is float16 (half the disk of float32, DINOv2's own precision is not lost
         # for a frozen-feature reader); anything else was not written by `write_features`.
