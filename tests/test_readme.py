@@ -149,3 +149,24 @@ def test_readme_pipeline_runs_as_written(tmp_path):
     assert list((tmp_path / "runs" / "iql_halo").glob("policy_seed*.msgpack"))
     print("\n".join(f"{dt:6.1f} s  {c[:90]}" for c, dt in log))
 
+
+
+def test_scan_answers_rule_by_hand():
+    """The stand-in annotator of step 2 (data_tools/scan_answers.py), on hand-made scans."""
+    import importlib.util
+
+    import numpy as np
+
+    spec = importlib.util.spec_from_file_location("scan_answers", ROOT / "data_tools" / "scan_answers.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    angles = np.radians([-45.0, 0.0, 45.0, 180.0])  # right, ahead, left, behind
+    ranges = np.array([[3.0, 3.0, 3.0, 0.1],     # open: all but danger (behind does not count)
+                       [0.5, 3.0, 3.0, 9.0],     # wall on the right
+                       [3.0, 0.3, 0.8, 9.0],     # obstacle ahead: danger, no accelerate, no left
+                       [np.nan] * 4])            # no scan: unanswered
+    answered, ans = mod.scan_answers(ranges, angles, np.array([1.0, 1.0, 0.0, 1.0]))
+    assert answered.tolist() == [True, True, True, False]
+    assert ans.astype(int).tolist() == [[1, 1, 1, 1, 0], [1, 0, 1, 1, 0], [0, 1, 0, 0, 1], [0, 0, 0, 0, 0]]
+    assert mod.answers_csv(answered[:1], ans[:1]).splitlines() == [
+        "frame,left,right,decelerate,accelerate,danger,corrective_v,corrective_omega", "0,1,1,1,1,0,,"]

@@ -372,6 +372,8 @@ def extract_bag(bag_path, out, config: ExtractConfig = ExtractConfig(), *, robot
                 progress: Callable[[int], None] | None = None) -> BagResult:
     """Extract one bag into episodes under `out` (see the module docstring).
 
+    Takes no lock: `extract_bags` (the command) holds the lock on `out` for all its bags.
+
     Args:
       progress: called with the number of bag bytes processed since the last call.
     Returns:
