@@ -405,3 +405,19 @@ def test_auto_detect_error_lists_topics_and_yaml_error_has_line(tmp_path):
     badj.write_text('{"image": "/cam",\n "odom": }')
     with pytest.raises(InputError, match=r"map\.json: not valid JSON \(line 2, column"):
         load_topic_map(badj)
+
+
+def test_unknown_robot_error_names_bag_once_and_lists_topics(tmp_path, capsys):
+    from halo_jax.data.topics import TopicMap
+
+    tmap = TopicMap(robot="mine", image="/cam/compressed", odom="/wheel_odom")
+    d = scand_like_drive(seconds=1.5, image_gap=(9, 9))
+    for k in [k for k in d if k.startswith(("scan_", "joy_"))]:
+        d.pop(k)
+    bag = write_bag(tmp_path / "mystery.bag", robot=tmap, **d)
+    assert main(["extract", str(bag), "--out", str(tmp_path / "eps"), "--no-progress"]) == 2
+    cap = capsys.readouterr()
+    err = [ln for ln in cap.err.splitlines() if ln.strip()]
+    assert len(err) == 1 and err[0].count(str(bag)) == 1 and "mystery:" not in err[0]
+    assert "the bag has /cam/compressed, /wheel_odom" in err[0]
+    assert f"{bag}: error: cannot tell the robot" in cap.out  # the summary line: the path once too

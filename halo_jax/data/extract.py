@@ -309,7 +309,11 @@ def resolve_topics(bag_path: Path, topics_present: set[str], robot: str = "auto"
     if topics_file is not None:
         return load_topic_map(topics_file)
     if robot == "auto":
-        return guess_robot(bagio.bag_stem(bag_path), topics_present)
+        stem = bagio.bag_stem(bag_path)
+        try:
+            return guess_robot(stem, topics_present)
+        except InputError as err:  # name the bag by its path, once
+            raise InputError(f"{bag_path}: {str(err).removeprefix(f'{stem}: ')}") from None
     return preset(robot)
 
 
