@@ -374,8 +374,6 @@ def test_corrupt_frames_dropped_counted_and_quiet(tmp_path, capfd):
     assert err == ""  # libjpeg's "Corrupt JPEG data" warnings kept off the terminal
     assert res.undecodable == 2 and res.dropped["undecodable"] == 2
     assert "2 undecodable" in res.summary_line()
-    from halo_jax.data.features import eval_transform  # noqa: F401 - features would decode them all
-
     for name in res.episodes:
         ep = read_episode(tmp_path / "eps" / name)
         assert ep.meta["bag_counts"]["undecodable"] == 2

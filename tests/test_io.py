@@ -33,7 +33,7 @@ def test_temp_dirs_stale_removal_and_lock(tmp_path):
 
     import numpy as np
 
-    from halo_jax.io import Busy, atomic_save_npy, locked, remove_stale_temporaries, temp_dir_beside
+    from halo_jax.io import atomic_save_npy, locked, remove_stale_temporaries, temp_dir_beside
 
     atomic_save_npy(tmp_path / "a.npy", np.arange(3))
     assert np.load(tmp_path / "a.npy").tolist() == [0, 1, 2]

@@ -624,12 +624,9 @@ def extract_bags(bags: Sequence[Path], out, config: ExtractConfig = ExtractConfi
 
     Prints one summary line per bag as it finishes (through `print_line`) and shows one
     progress bar over all bags' bytes. Returns the results in the order of `bags`; failed bags
-    have status "error" and their one-line message (the others still run).
+    have status "error" and their one-line message (the others still run). Holds the lock on
+    `out` throughout (a second caller gets InputError) and first removes temporaries of killed runs.
     """
-    from rich.console import Console
-    from rich.progress import (BarColumn, DownloadColumn, Progress, TextColumn,
-                               TimeRemainingColumn, TransferSpeedColumn)
-
     bags = [Path(b) for b in bags]
     out = Path(out)
     stems = Counter(bagio.bag_stem(b) for b in bags)
