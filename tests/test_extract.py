@@ -312,6 +312,10 @@ def test_extracted_episode_camera_is_a_preset_annotate_reads(bags, tmp_path):
     assert read_episode(ep.path).meta["camera"] == "scand_jackal"
     assert CameraConfig.preset("scand_jackal") == CameraConfig.preset("jackal")
     assert CameraConfig.preset("scand_spot") == CameraConfig.preset("spot")
+    from halo_jax.data.episode import CAMERA_NAMES
+
+    for name in CAMERA_NAMES:  # the names episodes may hold are the presets the geometry takes
+        CameraConfig.preset(name)
     # An unknown camera is refused when the episode is read, naming the file.
     (ep.path / "meta.json").write_text(json.dumps({**meta, "camera": "husky-cam"}))
     with pytest.raises(InputError, match=r"meta\.json: camera: unknown camera preset 'husky-cam'"):

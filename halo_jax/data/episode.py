@@ -50,6 +50,10 @@ ODOMETRY_FILE = "odometry.npz"
 SCAN_FILE = "scan.npz"
 _RESERVED = {"odometry", "scan", "frames", "meta", "answers", "features"}
 
+#: Camera names meta.json may hold: the `halo_jax.geometry.CameraConfig.preset` names, and the
+#: older names of the same presets that episodes extracted earlier record.
+CAMERA_NAMES = ("jackal", "spot", "scand_jackal", "scand_spot")
+
 #: JPEG quality used when `write_episode` is given decoded images (ours; SCAND's own frames
 #: are passed through as recorded, never re-encoded).
 DEFAULT_JPEG_QUALITY = 90
@@ -402,13 +406,10 @@ def check_meta(meta: dict, where) -> None:
     if beams is not None and (_count(beams) is None or beams < 1):
         raise InputError(f"{where}: scan_beams: expected a positive integer or null, got {beams!r}")
     camera = meta.get("camera")
-    if camera is not None:
-        from halo_jax.geometry import CameraConfig
-
-        try:
-            CameraConfig.preset(camera)
-        except ValueError as err:
-            raise InputError(f"{where}: camera: {err}") from None
+    if camera is not None and camera not in CAMERA_NAMES:
+        # Checked against names, not CameraConfig.preset: reading an episode must not import JAX.
+        raise InputError(f"{where}: camera: unknown camera preset {camera!r}; expected one of "
+                         f"{sorted(set(CAMERA_NAMES) - {'scand_jackal', 'scand_spot'})}")
 
 
 def is_episode(path) -> bool:
