@@ -95,6 +95,11 @@ def run(args) -> int:
                 line = (f"{ep.path}: {len(ep)} frames -> features.npy {tuple(meta['shape'])} "
                         f"{meta['encoder']} ({meta['pos_interp']}), {len(ep) / max(dt, 1e-9):.1f} images/s")
             progress.console.print(line, markup=False, highlight=False, soft_wrap=True)
+    # Exit 0 promises every episode has complete features: check what is on disk, not what we did.
+    from halo_jax.data.features import read_features
+
+    for ep in episodes:
+        read_features(ep.path, expect_encoder=encoder.name)
     dt = time.perf_counter() - t0
     print(f"{len(episodes)} episode(s), {total} frames, {encoded} encoded with {encoder.name} "
           f"in {dt:.1f} s ({encoded / max(dt, 1e-9):.1f} images/s)", flush=True)
