@@ -212,3 +212,19 @@ def test_extract_out_is_a_file(bad_input, tmp_path):
     out.write_text("not a folder\n")
     bad_input.check(["extract", bag, "--out", out, "--no-progress"], inputs=[bag, out],
                     match=r"--out: .*out\.txt is not a directory")
+
+
+def test_extract_bad_arguments_found_by_probing(bad_input, tmp_path):
+    from halo_jax.data.bagwrite import write_scand_like_bag
+
+    bag = write_scand_like_bag(tmp_path / "d_Jackal.bag", seconds=1.5)
+    out = tmp_path / "eps"
+    # A huge rate overflowed the resampler's slot arithmetic (OverflowError in a worker).
+    bad_input.check(["extract", bag, "--out", out, "--rate", "1e308"], inputs=[bag], outputs=[out],
+                    match=r"--rate: must be a number of Hz in \(0, 1000\]")
+    # A source that is neither file nor folder (a device) crashed listing it.
+    bad_input.check(["extract", "/dev/null", "--out", out], outputs=[out], match=r"/dev/null: not a bag file or a folder")
+    # An --out under a file crashed in mkdir.
+    (tmp_path / "f").write_text("x")
+    bad_input.check(["extract", bag, "--out", tmp_path / "f" / "eps"], inputs=[bag, tmp_path / "f"],
+                    match=r"--out: cannot create .*f/eps \(.*f is not a writable folder\)")

@@ -27,6 +27,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    import os
     import sys
 
     from halo_jax.data.bags import find_bags
@@ -39,6 +40,11 @@ def run(args) -> int:
 
     if Path(args.out).exists() and not Path(args.out).is_dir():
         raise InputError(f"--out: {args.out} is not a directory")
+    for parent in Path(args.out).absolute().parents:  # the first existing ancestor must be a folder
+        if parent.exists():
+            if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+                raise InputError(f"--out: cannot create {args.out} ({parent} is not a writable folder)")
+            break
     config = ExtractConfig(rate_hz=args.rate)
     bags = find_bags(args.source)
     show = not args.no_progress and sys.stderr.isatty()

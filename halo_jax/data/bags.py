@@ -103,10 +103,17 @@ def find_bags(path) -> list[Path]:
         return [path]
     if is_ros2_bag_dir(path):
         return [path]
+    if not path.is_dir():
+        raise InputError(f"{path}: not a bag file or a folder (expected a ROS 1 .bag file, a ROS 2 "
+                         f"bag directory, or a folder of them)")
     found: list[Path] = []
 
     def walk(d: Path):
-        for child in sorted(d.iterdir()):
+        try:
+            children = sorted(d.iterdir())
+        except OSError as err:
+            raise InputError(f"{d}: cannot list ({err.strerror or err})") from None
+        for child in children:
             if child.name.startswith("."):
                 continue
             if child.is_dir():

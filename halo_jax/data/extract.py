@@ -31,7 +31,6 @@ summary line per bag.
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 import shutil
@@ -51,6 +50,8 @@ from halo_jax.errors import InputError
 from halo_jax.io import Busy, atomic_write_text, locked, remove_stale_temporaries
 
 RECORD_DIR = ".halo-extract"
+#: The highest --rate accepted, Hz (ours: far above any camera; keeps slot arithmetic finite).
+MAX_RATE_HZ = 1000.0
 
 
 @dataclass(frozen=True)
@@ -85,8 +86,8 @@ class ExtractConfig:
     max_undecodable_fraction: float = 0.2
 
     def __post_init__(self):
-        if not (self.rate_hz > 0 and math.isfinite(self.rate_hz)):
-            raise InputError(f"--rate: must be a positive number of Hz, got {self.rate_hz}")
+        if not (0 < self.rate_hz <= MAX_RATE_HZ):
+            raise InputError(f"--rate: must be a number of Hz in (0, {MAX_RATE_HZ:g}], got {self.rate_hz}")
         if not self.gap_s > 0:
             raise InputError(f"gap_s: must be positive, got {self.gap_s}")
         if self.gap_s < 1.0 / self.rate_hz:
