@@ -27,6 +27,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    import os
     import sys
 
     from halo_jax.data.bags import find_bags
@@ -35,6 +36,15 @@ def run(args) -> int:
 
     if args.workers is not None and args.workers < 1:
         raise InputError(f"--workers: must be >= 1, got {args.workers}")
+    from pathlib import Path
+
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise InputError(f"--out: {args.out} is not a directory")
+    for parent in Path(args.out).absolute().parents:  # the first existing ancestor must be a folder
+        if parent.exists():
+            if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+                raise InputError(f"--out: cannot create {args.out} ({parent} is not a writable folder)")
+            break
     config = ExtractConfig(rate_hz=args.rate)
     bags = find_bags(args.source)
     show = not args.no_progress and sys.stderr.isatty()
@@ -43,7 +53,7 @@ def run(args) -> int:
                            print_line=lambda line: print(line, flush=True))
     failed = [r for r in results if r.status == "error"]
     for r in failed:
-        print(f"halo-jax extract: error: {r.error}", file=sys.stderr)
+        print(f"halo-jax extract: error: {r.bag}: {r.error}", file=sys.stderr)
     done = [r for r in results if r.status != "error"]
     episodes = sum(len(r.episodes) for r in done)
     skipped = sum(r.status == "skipped" for r in done)

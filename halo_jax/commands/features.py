@@ -38,8 +38,8 @@ def _episodes(paths) -> list:
     found = []
     for raw in paths:
         path = Path(raw)
-        if is_episode(path):
-            found.append(path)
+        if is_episode(path) or (not path.name.startswith(".") and (path / "meta.json").is_file()):
+            found.append(path)  # a damaged meta.json is reported by read_episode, naming the field
         elif path.is_dir():
             children = sorted(c for c in path.iterdir() if c.is_dir() and is_episode(c))
             if not children:
@@ -95,6 +95,11 @@ def run(args) -> int:
                 line = (f"{ep.path}: {len(ep)} frames -> features.npy {tuple(meta['shape'])} "
                         f"{meta['encoder']} ({meta['pos_interp']}), {len(ep) / max(dt, 1e-9):.1f} images/s")
             progress.console.print(line, markup=False, highlight=False, soft_wrap=True)
+    # Exit 0 promises every episode has complete features: check what is on disk, not what we did.
+    from halo_jax.data.features import read_features
+
+    for ep in episodes:
+        read_features(ep.path, expect_encoder=encoder.name)
     dt = time.perf_counter() - t0
     print(f"{len(episodes)} episode(s), {total} frames, {encoded} encoded with {encoder.name} "
           f"in {dt:.1f} s ({encoded / max(dt, 1e-9):.1f} images/s)", flush=True)

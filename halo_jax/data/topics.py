@@ -16,13 +16,13 @@ Scans: Jackal `/velodyne_2dscan` (LaserScan), else `/velodyne_points` (PointClou
 A custom map (YAML or JSON) for other robots has the same fields as `TopicMap`::
 
     robot: my_robot
-    image: /front/compressed          # sensor_msgs/CompressedImage (required)
+    image: /front/compressed          # sensor_msgs/CompressedImage or raw Image (required)
     odom: /odometry/filtered          # nav_msgs/Odometry (required)
     twist_frame: body                 # body | world: the frame of odom's twist
     scan: /scan                       # LaserScan or PointCloud2, optional
     points: /points                   # PointCloud2 fallback when `scan` is absent, optional
     joy: /joy                         # sensor_msgs/Joy, optional
-    camera: scand_jackal              # a halo_jax.geometry.CameraConfig preset, optional
+    camera: jackal                    # a camera preset: jackal | spot, optional
     points_z_band: [-0.3, 0.5]        # m, cloud points kept for the 2-D scan, optional
 """
 
@@ -41,7 +41,7 @@ class TopicMap:
 
     Attributes:
       robot: a name recorded in each episode's meta.json.
-      image: sensor_msgs/CompressedImage topic (required).
+      image: sensor_msgs/CompressedImage or raw sensor_msgs/Image topic (required).
       odom: nav_msgs/Odometry topic (required).
       twist_frame: "body" if odom's twist is in the robot frame (Jackal), "world" if it is in
         the odometry frame and must be rotated by the pose's yaw (SCAND's Spot).
@@ -85,7 +85,7 @@ JACKAL = TopicMap(
     scan="/velodyne_2dscan",
     points="/velodyne_points",
     joy="/bluetooth_teleop/joy",
-    camera="scand_jackal",
+    camera="jackal",
 )
 
 SPOT = TopicMap(
@@ -96,7 +96,7 @@ SPOT = TopicMap(
     scan="/scan",
     points="/velodyne_points",
     joy="/joystick",
-    camera="scand_spot",
+    camera="spot",
 )
 
 PRESETS: dict[str, TopicMap] = {"jackal": JACKAL, "spot": SPOT}
@@ -127,6 +127,12 @@ def load_topic_map(path) -> TopicMap:
             data = yaml.safe_load(text)
     except Exception as err:  # noqa: BLE001 - any parser error is the file's fault
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        mark = getattr(err, "problem_mark", None) or getattr(err, "context_mark", None)
+        if mark is not None:  # PyYAML: the first line of its message has no position
+            problem = getattr(err, "problem", None) or first
+            first = f"line {mark.line + 1}, column {mark.column + 1}: {problem}"
+        elif isinstance(err, json.JSONDecodeError):
+            first = f"line {err.lineno}, column {err.colno}: {err.msg}"
         raise InputError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'} "
                          f"({first})") from None
     if not isinstance(data, dict):
@@ -167,5 +173,6 @@ def guess_robot(bag_name: str, topics: set[str]) -> TopicMap:
     present = [m for m in PRESETS.values() if m.image in topics]
     if len(present) == 1:
         return present[0]
+    listed = ", ".join(sorted(topics)) or "no topics"
     raise InputError(f"{bag_name}: cannot tell the robot (no 'Jackal'/'Spot' in the name, and the "
-                     f"topics match no SCAND preset); pass --robot or --topics FILE")
+                     f"topics match no SCAND preset; the bag has {listed}); pass --robot or --topics FILE")
