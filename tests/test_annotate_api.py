@@ -47,13 +47,21 @@ def episode(tmp_path, episode_template):
 
 
 class Client:
+    """A same-origin client: reads the token from the page, as the page's script does."""
+
     def __init__(self, server):
         self.host, self.port = server.server_address[:2]
+        self.token = None
+        status, html = self.request("GET", "/")
+        assert status == 200, html
+        self.token = re.search(rb'name="halo-annotate-token" content="([^"]+)"', html).group(1).decode()
 
     def request(self, method, path, body=None, headers=None, raw=None):
         conn = http.client.HTTPConnection(self.host, self.port, timeout=30)
         data = raw if raw is not None else (None if body is None else json.dumps(body).encode())
         hdrs = {"Content-Type": "application/json"} if data is not None else {}
+        if self.token is not None and method == "POST":
+            hdrs["X-Halo-Token"] = self.token
         hdrs.update(headers or {})
         conn.request(method, path, body=data, headers=hdrs)
         res = conn.getresponse()
@@ -308,6 +316,116 @@ def test_bad_requests(served, method, path, body, raw, headers, status, match):
     assert not (episode / LOG_FILE).exists()  # nothing written
 
 
+_GOOD = {"frame": 1, "answers": YES}
+_DANGER = dict(YES, danger=True)
+
+
+@pytest.mark.parametrize("method, path, body, raw, headers, status, match", [
+    # DNS rebinding: the browser reaches our port under the attacker's host name.
+    ("GET", "/api/answers", None, None, {"Host": "evil.example:{port}"}, 421, "Host: 'evil.example"),
+    ("GET", "/", None, None, {"Host": "evil.example:{port}"}, 421, "is not this server"),
+    ("POST", "/api/answer", _GOOD, None, {"Host": "evil.example:{port}"}, 421, "Host"),
+    ("GET", "/api/state", None, None, {"Host": "127.0.0.1:1"}, 421, "Host: '127.0.0.1:1'"),
+    ("GET", "/api/state", None, None, {"Host": "127.0.0.1.evil.example:{port}"}, 421, "Host"),
+    # Another origin (a page on another port, a sandboxed frame, a cross-site fetch).
+    ("POST", "/api/answer", _GOOD, None, {"Origin": "http://127.0.0.1:1"}, 403, "Origin: 'http://127.0.0.1:1'"),
+    ("POST", "/api/answer", _GOOD, None, {"Origin": "null"}, 403, "Origin: 'null'"),
+    ("POST", "/api/answer", _GOOD, None, {"Origin": "http://localhost:{port}"}, 403, "Origin"),
+    ("GET", "/api/answers", None, None, {"Origin": "http://evil.example"}, 403, "Origin"),
+    ("POST", "/api/answer", _GOOD, None, {"Sec-Fetch-Site": "cross-site"}, 403, "Sec-Fetch-Site"),
+    ("POST", "/api/answer", _GOOD, None, {"Sec-Fetch-Site": "same-site"}, 403, "Sec-Fetch-Site"),
+    # Not JSON, or no token.
+    ("POST", "/api/answer", None, b'{"frame": 1, "answers": null}', {"Content-Type": ""}, 415,
+     r"Content-Type: expected application/json, got \(none\)"),
+    ("POST", "/api/answer", None, b'{"frame": 1, "answers": null}',
+     {"Content-Type": "application/x-www-form-urlencoded"}, 415, "Content-Type"),
+    ("POST", "/api/answer", _GOOD, None, {"X-Halo-Token": ""}, 403, "X-Halo-Token: missing token"),
+    ("POST", "/api/advance", _GOOD, None, {"X-Halo-Token": "guess"}, 403, "X-Halo-Token: wrong token"),
+    ("OPTIONS", "/api/answer", None, None, {"Access-Control-Request-Method": "POST"}, 405, "not allowed"),
+    # Hostile bodies: huge integers, deep nesting, NaN, out-of-range actions.
+    ("POST", "/api/answer", None, b'{"frame": ' + b"9" * 400 + b', "answers": null}', None, 400,
+     "body: invalid JSON: integer of 400 digits"),
+    ("POST", "/api/answer", None, b'{"frame": 1, "answers": ' + json.dumps(_DANGER).encode()
+     + b', "corrective": [' + b"1" * 400 + b', 0]}', None, 400, "integer of 400 digits"),
+    ("POST", "/api/answer", None, b"[" * 30000 + b"]" * 30000, None, 400, "body: JSON nested too deeply"),
+    ("POST", "/api/answer", None, b'{"frame": 1, "answers": ' + b'{"a": ' * 5000 + b"1" + b"}" * 5000
+     + b"}", None, 400, "nested too deeply"),
+    ("POST", "/api/answer", None, b'{"frame": 1, "answers": ' + json.dumps(_DANGER).encode()
+     + b', "corrective": [NaN, 0]}', None, 400, "NaN is not a number JSON allows"),
+    ("POST", "/api/answer", {"frame": 1, "answers": _DANGER, "corrective": [50, 9]}, None, None, 400,
+     r"corrective: v 50 m/s outside the grid's limits \[0, 2\]"),
+    ("POST", "/api/answer", {"frame": 1, "answers": _DANGER, "corrective": [0.3, -1.6]}, None, None, 400,
+     r"omega -1.6 rad/s outside the grid's limits \[-1.5, 1.5\]"),
+    ("POST", "/api/advance", {"frame": 1, "answers": _DANGER, "corrective": [-0.3, 0]}, None, None, 400,
+     "v -0.3 m/s outside"),
+    ("POST", "/api/answer", {"frame": 1, "answers": _DANGER, "corrective": [1e308, 0]}, None, None, 400,
+     "outside the grid's limits"),
+    ("POST", "/api/answer", None, b'{"frame": 1, "answers": ' + json.dumps(_DANGER).encode()
+     + b', "corrective": [1e400, 0]}', None, 400, "corrective: expected finite numbers"),
+    ("POST", "/api/answer", None, b"\xff\xfe{}", None, 400, "body: not UTF-8"),
+])
+def test_foreign_and_hostile_requests_refused(served, method, path, body, raw, headers, status, match):
+    """Each refusal alone (everything else about the request is right): the status, a one-line
+    JSON error naming the header or field, nothing written, and the server keeps serving."""
+    client, episode = served
+    headers = {k: v.replace("{port}", str(client.port)) for k, v in headers.items()} if headers else None
+    got, payload = client.request(method, path, body, headers=headers, raw=raw)
+    assert got == status, payload
+    assert isinstance(payload, dict) and re.search(match, payload["error"]), payload
+    assert "\n" not in payload["error"] and len(payload["error"]) < 300
+    assert not (episode / LOG_FILE).exists() and not (episode / ANSWERS_FILE).exists()
+    # Still serving, and the same request done right is accepted.
+    assert client.get("/api/state")[0] == 200
+    assert client.post("/api/answer", _GOOD)[0] == 200
+
+
+def test_same_origin_and_loopback_names_accepted(served):
+    client, episode = served
+    for host in (f"localhost:{client.port}", f"LOCALHOST:{client.port}", f"[::1]:{client.port}"):
+        assert client.request("GET", "/api/state", headers={"Host": host})[0] == 200
+    origin = {"Origin": f"http://127.0.0.1:{client.port}", "Sec-Fetch-Site": "same-origin"}
+    status, res = client.post("/api/answer", _GOOD, headers=origin)
+    assert status == 200 and res["answered"]
+    status, res = client.post("/api/answer", {"frame": 2, "answers": _DANGER, "corrective": [2.0, -1.5]})
+    assert status == 200 and res["corrective"] == [2.0, -1.5]  # the limits themselves are allowed
+    assert read_answers(episode).answered.nonzero()[0].tolist() == [1, 2]
+
+
+def test_missing_host_refused(served):
+    """An HTTP/1.0 request without Host (http.client always sends one): a raw socket."""
+    import socket
+    client, _ = served
+    with socket.create_connection((client.host, client.port), timeout=10) as sock:
+        sock.sendall(b"GET /api/answers HTTP/1.0\r\n\r\n")
+        data = b""
+        while chunk := sock.recv(65536):
+            data += chunk
+    head, _, payload = data.partition(b"\r\n\r\n")
+    assert head.split(b" ")[1] == b"421" and b"(missing)" in payload
+
+
+def test_allowed_hosts():
+    from halo_jax.annotate.server import allowed_hosts
+    assert allowed_hosts("127.0.0.1", 8765) == {"127.0.0.1:8765", "localhost:8765", "[::1]:8765"}
+    assert "192.168.1.5:81" in allowed_hosts("192.168.1.5", 81)
+    assert allowed_hosts("0.0.0.0", 81) == allowed_hosts("127.0.0.1", 81)
+    assert "[fe80::1]:9" in allowed_hosts("fe80::1", 9)
+    assert "localhost" in allowed_hosts("127.0.0.1", 80) and "localhost" not in allowed_hosts("127.0.0.1", 81)
+
+
+def test_second_session_on_an_episode_is_refused(episode):
+    """One annotation server per episode: the second is refused (InputError, one line) until the
+    first closes; a killed holder would release the lock with its process."""
+    from halo_jax.errors import InputError
+    first = AnnotationSession(episode)
+    try:
+        with pytest.raises(InputError, match=r"annotate\.lock: the episode is already being annotated"):
+            AnnotationSession(episode)
+    finally:
+        first.close()
+    AnnotationSession(episode).close()
+
+
 def test_next_unanswered_wraps(served):
     client, _ = served
     for i in (0, 1, 2, 5):
@@ -399,3 +517,16 @@ def test_cli_bad_input(episode, tmp_path):
     assert r.returncode == 2 and "expected .csv or .json" in r.stderr
     r = _cli("annotate", episode, "--port", "70000")
     assert r.returncode == 2 and "--port" in r.stderr
+
+
+def test_page_limits_are_the_grids():
+    """The server's corrective range is the grid the page draws, so every drawn action saves."""
+    import inspect
+
+    from halo_jax.annotate.server import PAGE_V_LIM, PAGE_W_LIM
+    from halo_jax.nn.reward_model import ActionGridConfig
+    from halo_jax.preferences import action_grid
+
+    sig = inspect.signature(action_grid).parameters
+    assert PAGE_V_LIM == ActionGridConfig().v_lim == sig["v_lim"].default
+    assert PAGE_W_LIM == ActionGridConfig().w_lim == sig["w_lim"].default

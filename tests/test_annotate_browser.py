@@ -33,7 +33,7 @@ def env(tmp_path_factory):
     driver = headless_chromium(root / "profile", window=(1300, 800))
     driver.set_page_load_timeout(60)
     try:
-        yield driver, f"http://127.0.0.1:{server.server_address[1]}/", episode
+        yield driver, f"http://127.0.0.1:{server.server_address[1]}/", episode, server
     finally:
         driver.quit()
         server.shutdown()
@@ -119,7 +119,7 @@ def test_keys_click_and_saved_answers(env, tmp_path):
     from selenium.webdriver.common.keys import Keys
     from halo_jax.data.answers import read_answers
 
-    driver, url, episode = env
+    driver, url, episode, _ = env
     driver.get(url)
     _settled(driver)
     assert "halo-jax annotate" in driver.title
@@ -204,3 +204,102 @@ def test_keys_click_and_saved_answers(env, tmp_path):
     assert a.answers[3].tolist() == [True, False, True, True, False] and np.isnan(a.corrective[3]).all()
     driver.save_screenshot(str(tmp_path / "page.png"))
     assert (tmp_path / "page.png").stat().st_size > 10_000
+
+
+ATTACK_PAGE = """<!doctype html><html><head><title>attacker</title></head><body>
+<iframe name="sink" id="sink"></iframe>
+<form id="f" method="POST" action="TARGET/api/answer" enctype="text/plain" target="sink">
+<input name='{"frame": FRAME, "answers": null, "x": "' value='"}'></form>
+<script>
+const T = "TARGET";
+const body = JSON.stringify({frame: FRAME, answers: {left: true, right: true, decelerate: true,
+                             accelerate: true, danger: true}, corrective: null});
+const tries = [
+  // The write that went through before: a no-cors POST of a Blob (no Content-Type at all).
+  () => fetch(T + "/api/answer", {mode: "no-cors", method: "POST", body: new Blob([body])}),
+  () => fetch(T + "/api/answer", {mode: "no-cors", method: "POST",
+                                  body: new Blob([body], {type: "application/json"})}),
+  () => fetch(T + "/api/advance", {mode: "no-cors", method: "POST",
+                                   headers: {"Content-Type": "text/plain"}, body: body}),
+  // A CORS write (preflighted) and a CORS read: no CORS headers, so the browser refuses.
+  () => fetch(T + "/api/answer", {method: "POST", headers: {"Content-Type": "application/json"}, body: body}),
+  () => fetch(T + "/api/answers").then((r) => r.text()),
+];
+(async () => {
+  const out = [];
+  for (const t of tries) {
+    try {
+      const r = await t();
+      out.push(typeof r === "string" ? "read" : "sent:" + r.type);
+    } catch (e) { out.push("refused"); }
+  }
+  // Last, a plain form POST into a hidden frame (a navigation, not a fetch).
+  document.getElementById("sink").onload = () => { window.attack = out; document.title = "done"; };
+  document.getElementById("f").submit();
+  setTimeout(() => { window.attack = out; document.title = "done"; }, 3000);
+})();
+</script></body></html>"""
+
+
+def test_cross_origin_page_cannot_write(env):
+    """A page from another local port tries every write a page can make without reading ours:
+    the answers on disk stay byte-for-byte the same, and our own page still saves."""
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+    from selenium.webdriver.common.keys import Keys
+
+    from halo_jax.data.answers import read_answers
+
+    driver, url, episode, server = env
+    frame = 5
+    page = ATTACK_PAGE.replace("TARGET", url.rstrip("/")).replace("FRAME", str(frame)).encode()
+
+    class Evil(BaseHTTPRequestHandler):
+        def do_GET(self):
+            self.send_response(200)
+            self.send_header("Content-Type", "text/html")
+            self.send_header("Content-Length", str(len(page)))
+            self.end_headers()
+            self.wfile.write(page)
+
+        def log_message(self, *a):
+            pass
+
+    evil = ThreadingHTTPServer(("127.0.0.1", 0), Evil)
+    th = threading.Thread(target=evil.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
+    th.start()
+
+    def files():
+        return {p.name: p.read_bytes() for p in episode.iterdir() if p.name.startswith("answers.")
+                and p.name != "answers.lock"}
+
+    try:
+        server.session.store.flush()  # an earlier test's last answer may still be only in the log
+        before = files()
+        driver.get(f"http://127.0.0.1:{evil.server_address[1]}/")
+        _wait(driver, "return document.title === 'done'")
+        results = driver.execute_script("return window.attack")
+        time.sleep(0.5)  # let any write that got through reach the disk
+        # Nothing changed on disk, and not because the browser never sent the writes: the
+        # three no-cors POSTs and the form reached the server and were refused there (the
+        # preflighted CORS write and the CORS read the browser stops itself).
+        assert files() == before
+        assert len(results) == 5, results
+        writes = [r for r in server.refused if r[0] == "POST"]
+        assert len(writes) >= 4 and {r[2] for r in writes} == {403}, list(server.refused)
+        assert all("Origin" in r[3] for r in writes), writes
+        assert not read_answers(episode, num_frames=T).answered[frame]
+    finally:
+        evil.shutdown()
+        evil.server_close()
+
+    # The same-origin page still saves.
+    driver.get(url)
+    _settled(driver)
+    _keys(driver, "g")
+    driver.find_element("id", "jump-input").send_keys(Keys.BACKSPACE * 3 + str(frame) + Keys.ENTER)
+    _settled(driver)
+    assert _shown(driver)["frame"] == frame
+    was = bool(read_answers(episode, num_frames=T).answers[frame, 1])
+    _keys(driver, "r")
+    a = read_answers(episode, num_frames=T)
+    assert a.answered[frame] and bool(a.answers[frame, 1]) != was

@@ -321,3 +321,106 @@ def test_throttled_compaction_log_is_still_the_truth(tmp_path):
     mtime = (tmp_path / ANSWERS_FILE).stat().st_mtime_ns
     s.flush()  # nothing new: no rewrite
     assert (tmp_path / ANSWERS_FILE).stat().st_mtime_ns == mtime
+
+
+# --- hostile files ---------------------------------------------------------------------------
+
+def _corrupt_text(tmp_path, text: str):
+    write_answers(tmp_path, _sample())
+    (tmp_path / ANSWERS_FILE).write_text(text)
+
+
+_HEAD = '{"format":"halo-jax/answers","version":1,"num_frames":6,"questions":' + json.dumps(list(
+    ("left", "right", "decelerate", "accelerate", "danger")))
+_DANGER_REC = '"frame":2,"left":true,"right":true,"decelerate":true,"accelerate":true,"danger":true'
+
+
+@pytest.mark.parametrize("text, match", [
+    (_HEAD + ',"frames":[{' + _DANGER_REC + ',"corrective":[1' + "0" * 400 + ',0]}]}',
+     "invalid JSON: integer of 401 digits"),
+    (_HEAD + ',"frames":[{' + _DANGER_REC + ',"corrective":[1e400,0]}]}',
+     r"frames\[0\]\.corrective: expected finite numbers"),
+    (_HEAD + ',"frames":[{' + _DANGER_REC + ',"corrective":[NaN,0]}]}', "NaN is not a number JSON allows"),
+    (_HEAD + ',"frames":[{' + _DANGER_REC + ',"corrective":[50,9]}]}',
+     r"frames\[0\]\.corrective: v 50 m/s outside the robots' limits \[0, 2\]"),
+    (_HEAD + ',"frames":[{' + _DANGER_REC + ',"corrective":[0.5,-2.5]}]}', "omega -2.5 rad/s outside"),
+    (_HEAD + ',"frames":' + "[" * 100000 + "]" * 100000 + "}", "JSON nested too deeply"),
+    (_HEAD + ',"frames":[],"x":' + "[" * 70 + "]" * 70 + "}", r"nested too deeply \(at most 64 levels\)"),
+    (_HEAD.replace('"num_frames":6', '"num_frames":99999999999') + ',"frames":[]}', "num_frames: expected an integer in"),
+])
+def test_hostile_answers_json(tmp_path, text, match):
+    _corrupt_text(tmp_path, text)
+    with pytest.raises(InputError, match=match) as info:
+        read_answers(tmp_path)
+    assert str(tmp_path / ANSWERS_FILE) in str(info.value) and "\n" not in str(info.value)
+
+
+def test_answers_file_is_a_directory(tmp_path):
+    (tmp_path / ANSWERS_FILE).mkdir()
+    with pytest.raises(InputError, match="answers.json: is a directory"):
+        read_answers(tmp_path, num_frames=6)
+    with pytest.raises(InputError, match="answers.json: is a directory"):
+        write_answers(tmp_path, _sample())
+    with pytest.raises(InputError, match="is a directory"):
+        import_answers(tmp_path / ANSWERS_FILE, 6)
+    (tmp_path / "out.csv").mkdir()
+    with pytest.raises(InputError, match="out.csv: is a directory"):
+        export_answers(_sample(), tmp_path / "out.csv")
+
+
+def test_hostile_log_entries(tmp_path):
+    write_answers(tmp_path, Answers.empty(6))
+    log = tmp_path / LOG_FILE
+    for line, match in [("[" * 50000 + "]" * 50000, "nested too deeply"),
+                        ('{"seq":1,"num_frames":' + "9" * 30 + ',"frame":0,"answers":null}', "integer of 30 digits"),
+                        ('{"seq":1,"num_frames":99999999999,"frame":0,"answers":null}', "exceeds 10000000")]:
+        log.write_text(line + "\n")
+        with pytest.raises(InputError, match=match):
+            read_answers(tmp_path)
+
+
+def test_bom_is_skipped(tmp_path):
+    """Excel saves CSV as UTF-8 with a byte-order mark; a JSON file may carry one too."""
+    a = _sample()
+    (tmp_path / "excel.csv").write_bytes(b"\xef\xbb\xbf" + answers_to_csv(a).replace("\n", "\r\n").encode())
+    _eq(import_answers(tmp_path / "excel.csv", 6), a)
+    export_answers(a, tmp_path / "a.json")
+    (tmp_path / "bom.json").write_bytes(b"\xef\xbb\xbf" + (tmp_path / "a.json").read_bytes())
+    _eq(import_answers(tmp_path / "bom.json", 6), a)
+
+
+def test_corrective_limits_are_the_robot_envelope():
+    from halo_jax.data.answers import CORRECTIVE_V_LIM, CORRECTIVE_W_LIM
+    from halo_jax.robots import RobotConfig
+    assert CORRECTIVE_V_LIM == (0.0, 2.0) and CORRECTIVE_W_LIM == (-2.0, 2.0)
+    for name in ("jackal", "spot", "husky"):
+        r = RobotConfig.preset(name)
+        assert CORRECTIVE_V_LIM[0] <= r.v_min and r.v_max <= CORRECTIVE_V_LIM[1] and r.w_max <= CORRECTIVE_W_LIM[1]
+    a = _sample()
+    a.corrective[2] = [2.0, -2.0]  # the limits themselves are fine
+    validate_answers(a)
+    a.corrective[2] = [2.1, 0.0]
+    with pytest.raises(InputError, match=r"answers.corrective: frame 2: v 2.1 m/s outside"):
+        validate_answers(a)
+
+
+def test_files_are_written_0644(tmp_path):
+    import os
+    import stat
+    old = os.umask(0o077)  # even under a strict umask the results are meant to be shared
+    try:
+        write_answers(tmp_path, _sample())
+        export_answers(_sample(), tmp_path / "out.csv")
+    finally:
+        os.umask(old)
+    for name in (ANSWERS_FILE, "out.csv"):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o644, name
+
+
+def test_split_modules_and_package_names():
+    import halo_jax.data.answers as pkg
+    from halo_jax.data.answers import codec, store
+    assert pkg.Answers is codec.Answers and pkg.AnswerStore is store.AnswerStore
+    assert pkg.read_answers is store.read_answers and pkg.answers_from_csv is codec.answers_from_csv
+    for name in pkg.__all__:
+        assert getattr(pkg, name) is not None, name

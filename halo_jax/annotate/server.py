@@ -20,14 +20,29 @@ Endpoints (all JSON unless noted; errors are 4xx with {"error": "<field>: <probl
   GET  /api/next_unanswered?after=i
                                  {"frame": next unanswered after i (wrapping), or null}
   GET  /api/answers              the whole answers.json object (schema in halo_jax.data.answers)
+
+Who may talk to it. The page has no login, so a page the user opens elsewhere in the same browser
+must not be able to write (or read) answers. Every request must name the server in its `Host`
+header as a loopback name (127.0.0.1, localhost, [::1], or the literal address it listens on)
+with its port: a DNS-rebinding page reaches the port under its own host name and is refused
+(421). A request carrying `Origin` (or `Sec-Fetch-Site`) must come from this very origin (403).
+A POST must also be `Content-Type: application/json` (415; a cross-origin `no-cors` fetch or
+form cannot send that) and carry the per-server token from the page's `<meta
+name="halo-annotate-token">` in `X-Halo-Token` (403; another origin cannot read the page). The
+body is at most MAX_BODY bytes (413), JSON at most 64 levels deep with integers of at most 20
+digits (400), and a corrective action must lie within the grid's limits (400).
 """
 
 from __future__ import annotations
 
 import collections
+import hmac
+import ipaddress
 import json
 import math
 import re
+import secrets
+import sys
 import threading
 import time
 from functools import lru_cache
@@ -39,7 +54,8 @@ from urllib.parse import parse_qs, urlparse
 
 import numpy as np
 
-from halo_jax.data.answers import QUESTIONS, AnswerStore, answers_to_json
+from halo_jax.data.answers import QUESTIONS, AnswerStore, SessionLock, answers_to_json, loads_json
+from halo_jax.data.answers.codec import check_corrective
 from halo_jax.errors import InputError
 
 __all__ = ["AnnotationSession", "make_server", "RequestError"]
@@ -51,6 +67,20 @@ MAX_BODY = 64 * 1024
 COMPACT_INTERVAL_S = 1.0
 #: Window of the frames-per-minute figure (s; ours).
 RATE_WINDOW_S = 300.0
+#: A client that sends its request this slowly is cut off (s; ours): one slow client must not
+#: hold a handler thread forever.
+REQUEST_TIMEOUT_S = 30.0
+#: Header that carries the page's token on every POST.
+TOKEN_HEADER = "X-Halo-Token"
+#: Placeholder in index.html replaced by the server's token.
+TOKEN_PLACEHOLDER = b"__HALO_ANNOTATE_TOKEN__"
+LOOPBACK_NAMES = ("127.0.0.1", "localhost", "[::1]")
+#: A corrective action the page posts must be one its grid can offer: the limits the 25-action
+#: grid is clipped to (m/s, rad/s; `halo_jax.preferences.action_grid`'s defaults, ours).
+PAGE_V_LIM = (0.0, 2.0)
+PAGE_W_LIM = (-1.5, 1.5)
+#: How many foreign (403 / 415 / 421) requests `server.refused` remembers (ours).
+REFUSED_KEPT = 100
 
 STATIC_FILES = {
     "/": ("index.html", "text/html; charset=utf-8"),
@@ -80,9 +110,19 @@ class AnnotationSession:
         self.num_frames = len(self.episode)
         if self.num_frames == 0:
             raise InputError(f"{episode_dir}: the episode has no frames")
-        self.camera, self.camera_name, self.camera_note = camera_for_episode(
-            self.episode.meta, self.episode.image_hw, camera)
-        self.store = AnswerStore(self.episode.path, self.num_frames, compact_interval_s=COMPACT_INTERVAL_S)
+        try:
+            self.camera, self.camera_name, self.camera_note = camera_for_episode(
+                self.episode.meta, self.episode.image_hw, camera)
+        except InputError as err:  # name the file, not just "meta.json"
+            raise InputError(f"{self.episode.path}/{err}") from None
+        # One server per episode: a second one would only confuse the annotator (two pages
+        # overwriting each other), so it is refused before anything is written.
+        self.lock = SessionLock(self.episode.path).acquire()
+        try:
+            self.store = AnswerStore(self.episode.path, self.num_frames, compact_interval_s=COMPACT_INTERVAL_S)
+        except BaseException:
+            self.lock.release()
+            raise
         self._stop = threading.Event()
         self._flusher = threading.Thread(target=self._flush_loop, name="answers-flush", daemon=True)
         self._flusher.start()
@@ -99,9 +139,14 @@ class AnnotationSession:
                 pass
 
     def close(self) -> None:
-        """Stop the background flush and bring answers.json up to date."""
+        """Stop the background flush, bring answers.json up to date and release the episode."""
         self._stop.set()
-        self.store.flush()
+        try:
+            self.store.flush()
+        finally:
+            lock = getattr(self, "lock", None)
+            if lock is not None:
+                lock.release()
 
     # -- data
     def _grid_uncached(self, i: int) -> dict:
@@ -171,7 +216,7 @@ class AnnotationSession:
             raise RequestError(400, "frame: missing")
         frame = body["frame"]
         if not isinstance(frame, int) or isinstance(frame, bool):
-            raise RequestError(400, f"frame: expected an integer, got {json.dumps(frame)}")
+            raise RequestError(400, f"frame: expected an integer, got {json.dumps(frame)[:40]}")
         if not 0 <= frame < self.num_frames:
             raise RequestError(404, f"frame: {frame} out of range [0, {self.num_frames})")
         if "answers" not in body:
@@ -196,16 +241,22 @@ class AnnotationSession:
         if ans is not None:
             for q, a in zip(QUESTIONS, ans):
                 if not isinstance(a, bool):
-                    raise RequestError(400, f"answers.{q}: expected true or false, got {json.dumps(a)}")
+                    raise RequestError(400, f"answers.{q}: expected true or false, got {json.dumps(a)[:40]}")
         corr = body.get("corrective")
         if corr is not None:
             if (not isinstance(corr, list) or len(corr) != 2
-                    or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in corr)
-                    or not all(math.isfinite(float(x)) for x in corr)):
+                    or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in corr)):
                 raise RequestError(400, "corrective: expected null or [v, omega] (two finite numbers)")
+            try:
+                corr = [float(corr[0]), float(corr[1])]
+                check_corrective(corr[0], corr[1], "corrective", v_lim=PAGE_V_LIM, w_lim=PAGE_W_LIM,
+                                 limits="the grid's limits")
+            except OverflowError:
+                raise RequestError(400, "corrective: number out of range") from None
+            except InputError as err:
+                raise RequestError(400, str(err)) from None
             if ans is None or not ans[4]:
                 raise RequestError(400, "corrective: only allowed when danger is true")
-            corr = [float(corr[0]), float(corr[1])]
         try:
             answers = self.store.set(frame, ans, corr)
         except InputError as err:  # pragma: no cover - validated above; the store re-checks
@@ -262,12 +313,35 @@ _FRAME_RE = re.compile(r"^/api/frame/([^/]+)$")
 _IMAGE_RE = re.compile(r"^/api/image/([^/]+)$")
 
 
-def _make_handler(session: AnnotationSession, quiet: bool):
+def allowed_hosts(bound_host: str, port: int) -> frozenset[str]:
+    """The `Host` header values a server listening on (bound_host, port) answers.
+
+    Loopback names with the port, plus the literal address it listens on when that is one
+    specific IP (an IP literal cannot be rebound by DNS; 0.0.0.0 and :: are not an address).
+    Port 80 may also be left out, as browsers do.
+    """
+    names = set(LOOPBACK_NAMES)
+    try:
+        ip = ipaddress.ip_address(bound_host)
+    except ValueError:
+        ip = None
+    if ip is not None and not ip.is_unspecified:
+        names.add(f"[{ip.compressed}]" if ip.version == 6 else ip.compressed)
+    hosts = {f"{n}:{int(port)}" for n in names}
+    if int(port) == 80:
+        hosts |= names
+    return frozenset(hosts)
+
+
+def _make_handler(session: AnnotationSession, quiet: bool, token: str):
     static_root = resources.files("halo_jax.annotate") / "static"
+    token_bytes = token.encode("ascii")
+    refused = collections.deque(maxlen=REFUSED_KEPT)
 
     class Handler(BaseHTTPRequestHandler):
         server_version = "halo-jax-annotate"
         protocol_version = "HTTP/1.1"
+        timeout = REQUEST_TIMEOUT_S
 
         def log_message(self, fmt, *args):  # noqa: D401 - quiet by default
             if not quiet:
@@ -279,6 +353,12 @@ def _make_handler(session: AnnotationSession, quiet: bool):
             self.send_header("Content-Length", str(len(body)))
             self.send_header("Cache-Control", cache)
             self.send_header("X-Content-Type-Options", "nosniff")
+            # No other origin may embed the images or the API's answers (no-cors reads), frame
+            # the page (clickjacking) or learn the URL from a Referer.
+            self.send_header("Cross-Origin-Resource-Policy", "same-origin")
+            self.send_header("Content-Security-Policy", "frame-ancestors 'none'")
+            self.send_header("X-Frame-Options", "DENY")
+            self.send_header("Referrer-Policy", "no-referrer")
             self.end_headers()
             if self.command != "HEAD":
                 self.wfile.write(body)
@@ -291,13 +371,41 @@ def _make_handler(session: AnnotationSession, quiet: bool):
 
         def _dispatch(self, fn):
             try:
+                self._check_origin()
                 fn()
             except RequestError as err:
+                if err.status in (403, 415, 421):
+                    refused.append((self.command, urlparse(self.path).path, err.status, err.message))
+                if self.command not in ("GET", "HEAD"):
+                    self.close_connection = True  # its body may be unread: do not parse it as a request
                 self._error(err.status, err.message)
             except InputError as err:
                 self._error(422, str(err))
-            except (BrokenPipeError, ConnectionResetError):
-                pass
+            except (BrokenPipeError, ConnectionResetError, TimeoutError):
+                self.close_connection = True
+            except Exception as err:  # noqa: BLE001 - one bad request must not take the server down
+                self.close_connection = True
+                print(f"annotate: internal error on {self.command} {urlparse(self.path).path}: "
+                      f"{type(err).__name__}: {err}", file=sys.stderr)
+                try:
+                    self._error(500, f"internal error: {type(err).__name__}")
+                except OSError:
+                    pass
+
+        def _check_origin(self):
+            """Host (DNS rebinding), Origin and Sec-Fetch-Site (cross-origin pages): see the module doc."""
+            port = self.server.server_address[1]
+            host = (self.headers.get("Host") or "").strip().lower()
+            if host not in allowed_hosts(self.server.server_address[0], port):
+                self.close_connection = True
+                raise RequestError(421, f"Host: {host or '(missing)'!r} is not this server; open "
+                                        f"http://127.0.0.1:{port}/")
+            origin = self.headers.get("Origin")
+            if origin is not None and origin.strip().lower() != f"http://{host}":
+                raise RequestError(403, f"Origin: {origin!r} is not this page's origin http://{host}")
+            site = self.headers.get("Sec-Fetch-Site")
+            if site is not None and site.strip().lower() not in ("same-origin", "none"):
+                raise RequestError(403, f"Sec-Fetch-Site: {site!r}: only this page may use the API")
 
         def do_GET(self):
             self._dispatch(self._get)
@@ -310,7 +418,7 @@ def _make_handler(session: AnnotationSession, quiet: bool):
         def do_PUT(self):
             self._dispatch(self._not_allowed)
 
-        do_DELETE = do_PATCH = do_PUT
+        do_DELETE = do_PATCH = do_OPTIONS = do_PUT
 
         def _not_allowed(self):
             raise RequestError(405, f"method {self.command} not allowed on {urlparse(self.path).path}")
@@ -321,7 +429,10 @@ def _make_handler(session: AnnotationSession, quiet: bool):
             path = url.path
             if path in STATIC_FILES:
                 name, ctype = STATIC_FILES[path]
-                self._send(200, (static_root / name).read_bytes(), ctype)
+                data = (static_root / name).read_bytes()
+                if name == "index.html":
+                    data = data.replace(TOKEN_PLACEHOLDER, token_bytes)
+                self._send(200, data, ctype)
             elif path == "/api/state":
                 self._json(200, session.state())
             elif m := _FRAME_RE.match(path):
@@ -367,28 +478,43 @@ def _make_handler(session: AnnotationSession, quiet: bool):
                 raise RequestError(413, f"body: {n} bytes exceeds the limit of {MAX_BODY}")
             raw = self.rfile.read(n)
             ctype = (self.headers.get("Content-Type") or "").split(";")[0].strip().lower()
-            if ctype and ctype != "application/json":
-                raise RequestError(415, f"Content-Type: expected application/json, got {ctype}")
+            if ctype != "application/json":
+                raise RequestError(415, f"Content-Type: expected application/json, got {ctype or '(none)'}")
+            sent = (self.headers.get(TOKEN_HEADER) or "").encode("ascii", "replace")
+            if not hmac.compare_digest(sent, token_bytes):
+                raise RequestError(403, f"{TOKEN_HEADER}: {'wrong' if sent else 'missing'} token "
+                                        "(reload the page served by this server)")
             try:
-                body = json.loads(raw.decode("utf-8"))
-            except (UnicodeDecodeError, json.JSONDecodeError) as err:
-                raise RequestError(400, f"body: invalid JSON ({getattr(err, 'msg', 'not UTF-8')})") from None
+                body = loads_json(raw, "body")
+            except InputError as err:
+                raise RequestError(400, str(err)) from None
             self._json(200, session.answer(body) if path == "/api/answer" else session.advance(body))
 
+    Handler.refused = refused
     return Handler
 
 
 def make_server(episode_dir, *, host: str = "127.0.0.1", port: int = 8765, camera: str | None = None,
-                quiet: bool = True, session: AnnotationSession | None = None) -> ThreadingHTTPServer:
+                quiet: bool = True, session: AnnotationSession | None = None,
+                token: str | None = None) -> ThreadingHTTPServer:
     """Build (not start) the threaded HTTP server for `episode_dir`; port 0 picks a free port.
 
-    `server.session` is the AnnotationSession; `server.serve_forever()` serves until shutdown().
+    `server.session` is the AnnotationSession; `server.token` the token its page sends with
+    every POST (random per server unless given); `server.refused` the last REFUSED_KEPT requests
+    refused as foreign (method, path, status, message); `server.serve_forever()` serves until
+    shutdown().
     """
+    own = session is None
     session = session or AnnotationSession(episode_dir, camera=camera)
+    token = token or secrets.token_urlsafe(24)
     try:
-        server = ThreadingHTTPServer((host, int(port)), _make_handler(session, quiet))
+        server = ThreadingHTTPServer((host, int(port)), _make_handler(session, quiet, token))
     except OSError as err:
+        if own:
+            session.close()
         raise InputError(f"--port: cannot listen on {host}:{port} ({err.strerror})") from None
     server.daemon_threads = True
     server.session = session
+    server.token = token
+    server.refused = server.RequestHandlerClass.refused
     return server

@@ -28,9 +28,10 @@ def register(sub) -> None:
 
 def run(args) -> int:
     import math
+    import os
     from pathlib import Path
 
-    from halo_jax.data.answers import AnswerStore, export_answers, import_answers
+    from halo_jax.data.answers import AnswerStore, export_answers, import_answers, read_answers
     from halo_jax.data.episode import read_episode
     from halo_jax.errors import InputError
 
@@ -39,16 +40,26 @@ def run(args) -> int:
         raise InputError(f"--port: expected 0..65535, got {args.port}")
     if args.import_file or args.export_file:
         episode = read_episode(episode_dir)
-        store = AnswerStore(episode_dir, len(episode), source="import")
+        if args.export_file:
+            # Refuse a bad target before importing anything: the import must not half-happen.
+            target = Path(args.export_file)
+            if target.is_dir():
+                raise InputError(f"--export: {target} is a directory; expected the answers file to "
+                                 "write (.csv or .json)")
+            if target.suffix.lower() not in (".csv", ".json"):
+                raise InputError(f"--export: {target}: unknown answers file type "
+                                 f"{target.suffix or '(none)'!r}; expected .csv or .json")
         if args.import_file:
             imported = import_answers(args.import_file, len(episode))
+            store = AnswerStore(episode_dir, len(episode), source="import")
             frames = [int(i) for i in imported.answered.nonzero()[0]]
             store.set_many([(i, imported.answers[i].tolist(),
                              None if math.isnan(imported.corrective[i][0])
                              else imported.corrective[i].tolist()) for i in frames])
             print(f"imported {len(frames)} answered frames from {args.import_file} into {episode_dir}")
         if args.export_file:
-            answers = store.snapshot()
+            # Reading needs no lock: export leaves the (possibly read-only) episode untouched.
+            answers = read_answers(episode_dir, num_frames=len(episode))
             export_answers(answers, args.export_file)
             print(f"exported {int(answers.answered.sum())} answered frames of {len(answers)} to {args.export_file}")
         return 0
@@ -60,6 +71,7 @@ def run(args) -> int:
     session = server.session
     host, port = server.server_address[:2]
     shown = f"[{host}]" if ":" in host else host
+    session.lock.set_owner(f"pid {os.getpid()} serving http://{shown}:{port}/")
     p = session.progress()
     print(f"annotating {episode_dir} ({p['answered']}/{p['total']} frames answered, camera "
           f"{session.camera_name}{'; ' + session.camera_note if session.camera_note else ''})")

@@ -33,6 +33,11 @@ function saveStatus(text, cls) {
   el.className = "save-status " + (cls || "muted");
 }
 
+// The server's per-page token (see server.py): sent with every POST so that no other page, which
+// cannot read this one, can write answers.
+const TOKEN = (document.querySelector('meta[name="halo-annotate-token"]') || {}).content || "";
+const POST_HEADERS = { "Content-Type": "application/json", "X-Halo-Token": TOKEN };
+
 async function api(path, options) {
   const res = await fetch(path, options);
   let body = null;
@@ -65,7 +70,7 @@ async function saveCurrent() {
   const body = { frame, answers: Object.assign({}, app.current.answers),
                  corrective: app.current.answers.danger ? app.current.corrective : null };
   const res = await api("/api/answer", {
-    method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
+    method: "POST", headers: POST_HEADERS, body: JSON.stringify(body) });
   if (app.data && app.data.frame === frame) {
     app.data.answered = res.answered;
     app.data.answers = res.answers;
@@ -235,7 +240,7 @@ function advance() {
     const body = { frame, answers: Object.assign({}, app.current.answers),
                    corrective: app.current.answers.danger ? app.current.corrective : null };
     const res = await api("/api/advance", {
-      method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
+      method: "POST", headers: POST_HEADERS, body: JSON.stringify(body) });
     saveStatus(`saved frame ${frame}`, "ok");
     app.current = { answers: Object.assign({}, res.next.shown.answers), corrective: res.next.shown.corrective };
     await showFrame(res.next);
