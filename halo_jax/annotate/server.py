@@ -54,7 +54,8 @@ from urllib.parse import parse_qs, urlparse
 
 import numpy as np
 
-from halo_jax.data.answers import QUESTIONS, AnswerStore, SessionLock, answers_to_json, loads_json
+from halo_jax.data.answers import (
+    QUESTIONS, AnswerStore, SessionLock, answers_to_json, loads_json, read_answers)
 from halo_jax.data.answers.codec import check_corrective
 from halo_jax.errors import InputError
 
@@ -115,6 +116,8 @@ class AnnotationSession:
                 self.episode.meta, self.episode.image_hw, camera)
         except InputError as err:  # name the file, not just "meta.json"
             raise InputError(f"{self.episode.path}/{err}") from None
+        # Damaged answers are refused before any lock file is created in the episode.
+        read_answers(self.episode.path, num_frames=self.num_frames)
         # One server per episode: a second one would only confuse the annotator (two pages
         # overwriting each other), so it is refused before anything is written.
         self.lock = SessionLock(self.episode.path).acquire()

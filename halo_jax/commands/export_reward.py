@@ -27,7 +27,7 @@ def run(args) -> int:
 
     out = Path(args.out)
     if out.is_dir():
-        raise InputError(f"{out}: is a directory; OUT is the bundle file to write")
+        raise InputError(f"OUT: {out} is a directory; expected the bundle file to write")
     state, meta = load_checkpoint(args.checkpoint, args.step)
     try:
         config = TrainConfig.from_dict(meta["config"])

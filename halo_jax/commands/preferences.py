@@ -32,11 +32,18 @@ def register(sub) -> None:
 
 
 def run_grid(args) -> int:
+    import math
+
     from rich.console import Console
     from rich.table import Table
 
+    from halo_jax.errors import InputError
     from halo_jax.grid_demo import grid_supervision
 
+    for flag, value in (("--v", args.v), ("--omega", args.omega)):
+        # argparse's float() takes 'nan' and 'inf'; a grid around either is meaningless.
+        if not math.isfinite(value):
+            raise InputError(f"{flag}: expected a finite number, got {value}")
     answers = _answers(args.answers)
     sup = grid_supervision((args.v, args.omega), answers, args.danger)
     position = {int(k): r for r, k in enumerate(sup["ranking"])}

@@ -67,6 +67,9 @@ def run(args) -> int:
     from halo_jax.export import load_reward
     from halo_jax.reward.dataset import preference_targets
 
+    out = Path(args.out) if args.out else Path(args.episode) / "reward_frames.png"
+    if out.is_dir():  # refuse before any work: nothing is drawn for a target that cannot be written
+        raise InputError(f"--out: {out} is a directory; expected the PNG file to write")
     scorer = load_reward(args.bundle)
     ep = read_episode(args.episode)
     feats, _ = read_features(args.episode, expect_encoder=scorer.model.encoder)
@@ -115,7 +118,6 @@ def run(args) -> int:
             ax.axis("off")
     sm = plt.cm.ScalarMappable(cmap=cmap)
     fig.colorbar(sm, ax=axes.ravel().tolist(), shrink=0.6, label="normalised reward / rank (1 = best); dashed = reference")
-    out = Path(args.out) if args.out else Path(args.episode) / "reward_frames.png"
     save_figure(fig, out, dpi=90)
     print(str(out))
     return 0
