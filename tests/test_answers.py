@@ -12,7 +12,8 @@ import pytest
 
 from halo_jax.data.answers import (
     ANSWERS_FILE, LOG_FILE, QUESTIONS, Answers, AnswerStore, answers_from_csv, answers_to_csv,
-    compact_answers, export_answers, import_answers, read_answers, validate_answers, write_answers)
+    answers_from_json, answers_to_json, compact_answers, export_answers, import_answers, read_answers,
+    validate_answers, write_answers)
 from halo_jax.errors import InputError
 
 
@@ -424,3 +425,50 @@ def test_split_modules_and_package_names():
     assert pkg.read_answers is store.read_answers and pkg.answers_from_csv is codec.answers_from_csv
     for name in pkg.__all__:
         assert getattr(pkg, name) is not None, name
+
+
+# --- a little fuzzing: whatever the bytes, a reader raises InputError (one line) or succeeds ---
+
+from hypothesis import given, strategies as st  # noqa: E402
+
+_json_values = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=True) | st.text(max_size=5),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(
+        st.sampled_from(["frame", "left", "danger", "corrective", "frames", "num_frames", "questions",
+                         "format", "version", "log_seq"]), inner, max_size=4),
+    max_leaves=12)
+
+
+def _only_input_errors(fn, *args):
+    try:
+        fn(*args)
+    except InputError as err:
+        assert "\n" not in str(err)
+
+
+@given(key=st.sampled_from(["format", "version", "num_frames", "questions", "log_seq", "log_bytes", "frames",
+                            "frame", "left", "danger", "corrective"]), value=_json_values)
+def test_fuzz_answers_json_fields(key, value):
+    obj = answers_to_json(_sample())
+    (obj if key not in ("frame", "left", "danger", "corrective") else obj["frames"][1])[key] = value
+    _only_input_errors(answers_from_json, obj)
+
+
+@given(edits=st.lists(st.tuples(st.integers(0, 10**6), st.sampled_from(list(',\n\r"0159eE.-+ naif\x00\ufeff'))),
+                      min_size=1, max_size=4))
+def test_fuzz_answers_csv_text(edits):
+    text = list(answers_to_csv(_sample()))
+    for pos, ch in edits:
+        text[pos % len(text)] = ch
+    _only_input_errors(answers_from_csv, "".join(text), 6)
+
+
+def test_questions_not_a_list_and_lone_cr_found_by_fuzzing(tmp_path):
+    obj = answers_to_json(_sample())
+    obj["questions"] = None
+    with pytest.raises(InputError, match="questions: expected"):
+        answers_from_json(obj)
+    with pytest.raises(InputError, match=r"line 2: not CSV \(field larger than field limit"):
+        answers_from_csv(answers_to_csv(_sample()).replace("\n", "\n" + "x" * 200_000, 1), 6)
+    # Old Mac line ends alone are fine.
+    _eq(answers_from_csv(answers_to_csv(_sample()).replace("\n", "\r"), 6), _sample())

@@ -361,3 +361,25 @@ def test_library_export_onto_a_directory(tmp_path):
 ])
 def test_grid_refuses_non_finite_reference(bad_input, argv, match):
     bad_input.check(argv, match=match)
+
+
+# --- a little fuzzing of bundles: flipped bytes give InputError (one line) or a valid bundle ---
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=20)
+@given(flips=st.lists(st.tuples(st.integers(0, 1499), st.integers(0, 255)), min_size=1, max_size=3))
+def test_fuzz_bundle_bytes(tmp_path_factory, bundle_raw, flips):
+    from halo_jax.errors import InputError
+    from halo_jax.export import read_reward_bundle
+
+    data = bytearray(msgpack.packb(bundle_raw, use_bin_type=True))
+    for pos, byte in flips:  # the first 1500 bytes hold the format, the configs and the first names
+        data[pos % len(data)] = byte
+    path = tmp_path_factory.mktemp("fuzz") / "f.msgpack"
+    path.write_bytes(bytes(data))
+    try:
+        read_reward_bundle(path)
+    except InputError as err:
+        assert "\n" not in str(err) and str(path) in str(err)

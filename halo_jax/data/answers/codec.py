@@ -269,7 +269,7 @@ def answers_from_json(obj, source: str = "answers.json") -> tuple[Answers, dict]
     if not _is_int(t) or not 0 <= t <= MAX_FRAMES:
         raise InputError(f"{source}: num_frames: expected an integer in [0, {MAX_FRAMES}], got {t!r}")
     qs = obj.get("questions", list(QUESTIONS))
-    if list(qs) != list(QUESTIONS):
+    if not isinstance(qs, list) or qs != list(QUESTIONS):
         raise InputError(f"{source}: questions: expected {list(QUESTIONS)}, got {qs!r}")
     header = {}
     for key in ("log_seq", "log_bytes"):
@@ -329,7 +329,16 @@ _FALSE = {"0", "false", "no", "n", "f"}
 def answers_from_csv(text: str, num_frames: int, source: str = "answers.csv") -> Answers:
     """Parse CSV answers for an episode of `num_frames` frames. Raises InputError naming row and column."""
     # Excel writes a UTF-8 byte-order mark at the start of a CSV; it is not part of the header.
-    rows = csv.reader(io.StringIO(text.removeprefix("\ufeff")))
+    # newline="": the csv module reads \r, \r\n and \n line ends itself (and quoted newlines).
+    reader = csv.reader(io.StringIO(text.removeprefix("\ufeff"), newline=""))
+
+    def checked(reader):
+        try:
+            yield from reader
+        except csv.Error as err:
+            raise InputError(f"{source}: line {reader.line_num}: not CSV ({err})") from None
+
+    rows = checked(reader)
     try:
         header = next(rows)
     except StopIteration:
