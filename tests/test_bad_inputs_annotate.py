@@ -98,6 +98,13 @@ def _serve_stored(text):
     return setup
 
 
+def _unknown_camera(tmp, ep):
+    meta = json.loads((ep / "meta.json").read_text())
+    meta["camera"] = "no_such_camera"
+    (ep / "meta.json").write_text(json.dumps(meta))
+    return ["annotate", ep, "--port", "0"], [ep], []
+
+
 def _export_to_dir(tmp, ep):
     d = tmp / "out.json"
     d.mkdir()
@@ -137,6 +144,7 @@ ANNOTATE_CASES = [
     ("stored-answers-huge-num-frames", _stored(_answers_json([]).replace(f'"num_frames": {T}', '"num_frames": 1e400')),
      r"answers\.json: num_frames: expected an integer"),
     ("serve-damaged-answers", _serve_stored(_with_corrective("[50, 9]")), r"answers\.json: frames\[0\]"),
+    ("serve-unknown-camera", _unknown_camera, r"episode/meta\.json: camera: .*'no_such_camera'"),
     ("export-onto-a-directory", _export_to_dir, r"--export: .*out\.json is a directory"),
     ("import-then-export-onto-a-directory", _export_and_import_bad_target, r"--export: .*out\.csv is a directory"),
 ]

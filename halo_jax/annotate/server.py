@@ -46,10 +46,8 @@ import sys
 import threading
 import time
 from functools import lru_cache
-from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
-from pathlib import Path
 from urllib.parse import parse_qs, urlparse
 
 import numpy as np
@@ -59,7 +57,7 @@ from halo_jax.data.answers import (
 from halo_jax.data.answers.codec import check_corrective
 from halo_jax.errors import InputError
 
-__all__ = ["AnnotationSession", "make_server", "RequestError"]
+__all__ = ["AnnotationSession", "make_server", "RequestError", "allowed_hosts"]
 
 #: Largest request body accepted (bytes; ours: an answer is ~150 bytes).
 MAX_BODY = 64 * 1024
