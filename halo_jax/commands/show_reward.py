@@ -46,6 +46,9 @@ def run(args) -> int:
     from halo_jax.reward.dataset import preference_targets
     from halo_jax.viz.reward_frames import reward_frames_figure
 
+    out = Path(args.out) if args.out else Path(args.episode) / "reward_frames.png"
+    if out.is_dir():  # refuse before any work: nothing is drawn for a target that cannot be written
+        raise InputError(f"--out: {out} is a directory; expected the PNG file to write")
     scorer = load_reward(args.bundle)
     ep = read_episode(args.episode)
     feats, _ = read_features(args.episode, expect_encoder=scorer.model.encoder)
@@ -69,7 +72,6 @@ def run(args) -> int:
     images = [eval_transform(ep.image(f), transform) for f in frames]
     fig = reward_frames_figure(images, actions, rewards, rankings, cam, horizon_s=scorer.model.horizon_s,
                                frames=frames, answered=[bool(answers.answered[f]) for f in frames])
-    out = Path(args.out) if args.out else Path(args.episode) / "reward_frames.png"
     save_figure(fig, out, dpi=90)
     print(str(out))
     return 0
