@@ -25,6 +25,8 @@ COMMAND_MODULES = [
     "halo_jax.commands.export_reward",
     "halo_jax.commands.show_reward",
     "halo_jax.commands.benchmark",
+    "halo_jax.commands.drive",
+    "halo_jax.commands.sim_ros",
 ]
 
 

@@ -125,6 +125,11 @@ class _Msgs:
             width=pts.shape[0], fields=fields, is_bigendian=False, point_step=22,
             row_step=22 * pts.shape[0], data=rec.view(np.uint8).reshape(-1).copy(), is_dense=False)
 
+    def twist(self, v: float, w: float):
+        T = self.T
+        return T["geometry_msgs/msg/Twist"](linear=T["geometry_msgs/msg/Vector3"](x=float(v), y=0.0, z=0.0),
+                                            angular=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=float(w)))
+
     def joy(self, stamp_ns: int, axes, buttons):
         return self.T["sensor_msgs/msg/Joy"](
             header=self.header(stamp_ns, FRAME_IDS["joy"], "joy"),
@@ -152,6 +157,9 @@ def write_bag(
     joy_stamps=None,
     joy_axes=None,
     joy_buttons=None,
+    cmd_stamps=None,
+    cmd_twists=None,
+    cmd_topic: str = "/cmd_vel",
     zero_image_stamps: bool = False,
     record_delay_s: float = 0.0,
     storage: str = "sqlite3",
@@ -182,6 +190,8 @@ def write_bag(
         Velodyne-style sensor_msgs/PointCloud2 on the map's `points` topic.
       joy_stamps, joy_axes, joy_buttons: optional (J,), (J, A) float and (J, NB) int:
         sensor_msgs/Joy on the map's `joy` topic.
+      cmd_stamps, cmd_twists, cmd_topic: optional (C,) record times and (C, 2) (v m/s, omega
+        rad/s): geometry_msgs/Twist commands (no header) on `cmd_topic`.
       zero_image_stamps: write the images' header stamps as 0 (some drivers do; the reader
         then falls back to the record time).
       record_delay_s: receive delay added to every header stamp to give its record time, s.
@@ -277,6 +287,12 @@ def write_bag(
         for i, t in enumerate(joy_stamps):
             add(t, tmap.joy, "sensor_msgs/msg/Joy",
                 lambda i=i, t=t: msgs.joy(_ns(t), axes[i], buttons[i]))
+
+    if cmd_stamps is not None:
+        cmd_stamps = _check_stamps("cmd_stamps", cmd_stamps)
+        cmds = np.asarray(cmd_twists, np.float64).reshape(cmd_stamps.size, 2)
+        for i, t in enumerate(cmd_stamps):
+            add(t, cmd_topic, "geometry_msgs/msg/Twist", lambda i=i: msgs.twist(cmds[i, 0], cmds[i, 1]))
 
     events.sort(key=lambda e: e[0])
     tmp_parent = path.parent / f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"

@@ -129,8 +129,15 @@ def load_topic_map(path) -> TopicMap:
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise InputError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'} "
                          f"({first})") from None
+    return topic_map_from_data(data, path)
+
+
+def topic_map_from_data(data, where) -> TopicMap:
+    """A TopicMap from a parsed mapping (a YAML / JSON file's content); errors name `where`."""
+    path = Path(where)
     if not isinstance(data, dict):
         raise InputError(f"{path}: expected a mapping of topic fields")
+    data = dict(data)
     known = {f.name for f in fields(TopicMap)}
     unknown = sorted(set(data) - known)
     if unknown:
