@@ -25,6 +25,8 @@ def register(sub) -> None:
                    help="publish the world's goal (latched PoseStamped in the odometry frame)")
     p.add_argument("--drop-camera-after", type=float, default=0.0, metavar="S",
                    help="stop publishing the camera after S s of sim time (a sensor failure; 0: never)")
+    p.add_argument("--wait-for-driver", action="store_true",
+                   help="hold the clock at 0 until a node publishes on the command topic")
     p.add_argument("--result", default=None, metavar="JSON", help="write the run's poses, commands and outcome")
     p.set_defaults(func=run)
 
@@ -65,7 +67,7 @@ def run(args) -> int:
         raise InputError(why)
     config = SimNodeConfig(dt=args.dt, image_height=args.image_height, real_time_factor=args.real_time_factor,
                            max_time_s=args.max_time, stop_on_done=args.stop_on_done,
-                           camera_drop_after_s=args.drop_camera_after)
+                           camera_drop_after_s=args.drop_camera_after, wait_for_driver=args.wait_for_driver)
     run_sim(world, preset, config, publish_goal=args.publish_goal, raw_image=preset.image_type == "Image",
             result=args.result)
     return 0

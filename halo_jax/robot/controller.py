@@ -149,8 +149,13 @@ class Controller:
 
     def warmup(self) -> None:
         """Compile every stage once (before the first command is sent)."""
-        crop = np.zeros((self.image_size, self.image_size, 3), np.uint8)
-        feats = self.encode(crop) if self.needs_camera else None
+        feats = None
+        if self.needs_camera:  # the decoder's first call is slow too (codec and resampler set-up)
+            from halo_jax.data.episode import encode_jpeg
+
+            h = max(self.image_size, resize_for(self.image_size))
+            frame = np.zeros((h, int(h * self.camera.width / self.camera.height), 3), np.uint8)
+            feats = self.encode(self.decode(encode_jpeg(frame)))
         self.act(feats, np.full(self.beams, np.inf, np.float32), np.zeros(2), np.array([1.0, 0.0]))
 
 

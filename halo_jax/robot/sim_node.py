@@ -47,6 +47,9 @@ class SimNodeConfig:
       stop_on_done: end 1 s after the goal is reached or the robot collides (default False).
       camera_drop_after_s: stop publishing the camera after this much sim time (s; default 0 =
         never): a sensor failure for testing the drive node's stale-camera stop.
+      wait_for_driver: hold the clock at 0 (sensors still published) until a node publishes on
+        the command topic, so a driver that takes a while to compile starts at t = 0 (default
+        False).
       seed: sensor-noise seed.
     """
 
@@ -58,6 +61,7 @@ class SimNodeConfig:
     max_time_s: float = 0.0
     stop_on_done: bool = False
     camera_drop_after_s: float = 0.0
+    wait_for_driver: bool = False
     seed: int = 0
 
 
@@ -106,7 +110,7 @@ class SimPhysics:
 
 
 def run_sim(world, preset, config: SimNodeConfig = SimNodeConfig(), *, publish_goal: bool = False, raw_image=False,
-            result=None, node_name: str = "halo_sim", log=print) -> dict:
+            result=None, node_name: str = "halo_sim", log=functools.partial(print, flush=True)) -> dict:
     """Run the simulator node until it ends (see the module docstring); returns the run's record."""
     import jax
 
@@ -135,7 +139,7 @@ def run_sim(world, preset, config: SimNodeConfig = SimNodeConfig(), *, publish_g
     def on_cmd(msg):
         latest["cmd"], latest["t"] = (float(msg.linear.x), float(msg.angular.z)), sim_t["now"]
 
-    rospy.Subscriber(preset.cmd_vel_topic, Twist, on_cmd, queue_size=1)
+    cmd_sub = rospy.Subscriber(preset.cmd_vel_topic, Twist, on_cmd, queue_size=1)
     goal = np.asarray(world.goal, np.float64)
     if publish_goal:
         goal_pub = rospy.Publisher(preset.goal_topic, PoseStamped, queue_size=1, latch=True)
@@ -148,9 +152,15 @@ def run_sim(world, preset, config: SimNodeConfig = SimNodeConfig(), *, publish_g
     done_at = None
     wall0, k, seq = time.perf_counter(), 0, 0
     wall_render = []
+    waiting = config.wait_for_driver
     log(f"halo-jax sim-ros: {world_name(world)} on {topics.image}, {topics.odom}, {topics.scan}; "
-        f"dt {config.dt} s, camera {phys.camera.width}x{phys.camera.height}")
+        f"dt {config.dt} s, camera {phys.camera.width}x{phys.camera.height}"
+        f"{'; waiting for a driver on ' + preset.cmd_vel_topic if waiting else ''}")
     while not rospy.is_shutdown():
+        if waiting and cmd_sub.get_num_connections() > 0:
+            waiting = False
+            log("halo-jax sim-ros: a driver is connected; the clock runs")
+            wall0 = time.perf_counter() - k * config.dt / config.real_time_factor
         t = k * config.dt
         sim_t["now"] = EPOCH_S + t
         stamp = rospy.Time.from_sec(EPOCH_S + t)
@@ -174,6 +184,9 @@ def run_sim(world, preset, config: SimNodeConfig = SimNodeConfig(), *, publish_g
             ranges = np.asarray(phys.scan(phys.world, phys.state.pose, k_scan))
             scan_pub.publish(_laser(stamp, ranges, angles, phys.lidar, seq))
         seq += 1
+        if waiting:  # the same instant again, until a driver is there
+            time.sleep(0.2)
+            continue
         fresh = sim_t["now"] - latest["t"] <= config.cmd_timeout_s
         cmd = latest["cmd"] if fresh and done_at is None else (0.0, 0.0)
         poses.append(pose.tolist())
