@@ -31,7 +31,16 @@ demo: $(VENV)/.installed
 browser-deps:
 	@(command -v chromium && command -v chromedriver) >/dev/null || (apt-get update && apt-get install -y chromium chromium-driver)
 
-test: $(VENV)/.installed-test browser-deps
+# ROS 1 from Debian's own packages, for `halo-jax drive` / `sim-ros` and their tests (root on CI).
+# Optional: where they cannot be installed the ROS tests skip and say why.
+ROS_PACKAGES := ros-base python3-rospy python3-sensor-msgs python3-geometry-msgs python3-nav-msgs python3-rosbag
+.PHONY: ros-deps
+ros-deps:
+	@(command -v roscore && command -v rosbag && test -d /usr/lib/python3/dist-packages/rospy) >/dev/null \
+		|| (apt-get update && apt-get install -y --no-install-recommends $(ROS_PACKAGES)) \
+		|| echo "ros-deps: ROS 1 not installed; the ROS tests will skip"
+
+test: $(VENV)/.installed-test browser-deps ros-deps
 	$(PY) -m pytest
 
 # PyTorch-CPU + transformers parity of the DINOv2 loader (heavy; not part of `make test`).

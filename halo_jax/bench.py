@@ -20,6 +20,7 @@ WORKLOAD_MODULES = [
     "halo_jax.sim_bench",
     "halo_jax.planning_bench",
     "halo_jax.reward_bench",
+    "halo_jax.robot.bench",
 ]
 
 _WORKLOADS: dict[str, Callable[[], dict]] = {}

@@ -26,8 +26,8 @@ def goal_seeking_params(net: NetworkConfig, v: float = 0.8, gain: float = 1.5):
     """GaussianPolicy parameters, set by hand, that drive at `v` m/s and turn toward the goal:
     omega = w_max * tanh(gain * sin(bearing)), whatever the image (features are ignored)."""
     d = net.trunk.feature_dim
-    params = GaussianPolicy(net).init(jax.random.key(0), jnp.zeros((1, 16, d)), jnp.zeros((1, 2)))["params"]
-    params = jax.tree.map(np.zeros_like, params)
+    shapes = jax.eval_shape(GaussianPolicy(net).init, jax.random.key(0), jnp.zeros((1, 16, d)), jnp.zeros((1, 2)))
+    params = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), shapes["params"])
     h0, h1 = net.hidden
     k0 = np.zeros((d + 3, h0), np.float32)
     k0[d + 2, 0], k0[d + 2, 1] = 1.0, -1.0         # relu(sin b), relu(-sin b)
@@ -52,8 +52,18 @@ def make_policy_bundle(path, trunk=TINY, robot=RobotConfig.jackal()):
 def make_reward_bundle(path, model=TINY):
     f = jnp.zeros((1, model.num_patches, model.feature_dim), jnp.float16)
     a = jnp.zeros((1, 25, 2))
-    params = RewardModel(model).init(jax.random.key(3), f, a)["params"]
+    # Random N(0, 0.1^2) leaves of the model's tree (shapes traced, never compiled: initialising
+    # the mask CNN costs 20-50 s on a loaded 2-core CPU, jitted or not).
+    shapes = jax.eval_shape(RewardModel(model).init, jax.random.key(3), f, a)["params"]
+    rng = np.random.default_rng(3)
+    params = jax.tree.map(lambda x: (0.1 * rng.standard_normal(x.shape)).astype(x.dtype), shapes)
     return export_reward(path, params, model, camera=model_camera(model))
+
+
+@pytest.fixture(scope="module")
+def bundles(tmp_path_factory):
+    d = tmp_path_factory.mktemp("bundles")
+    return make_policy_bundle(d / "p.msgpack"), make_reward_bundle(d / "r.msgpack")
 
 
 class FakeController:
@@ -104,11 +114,11 @@ def test_core_scan_timeout_when_the_planner_reads_the_scan():
     assert core.tick(1.15).reason == "stale scan"
 
 
-def test_controller_policy_command_matches_the_hand_made_policy(tmp_path):
+def test_controller_policy_command_matches_the_hand_made_policy(bundles):
     from halo_jax.robot.controller import build_controller
     from halo_jax.robot.presets import get_preset
 
-    ctl = build_controller(preset=get_preset("jackal"), bundle=str(make_policy_bundle(tmp_path / "p.msgpack")))
+    ctl = build_controller(preset=get_preset("jackal"), bundle=str(bundles[0]))
     assert ctl.method == "policy" and ctl.image_size == IMAGE and ctl.encoder_name == "patchproj"
     frame = np.random.default_rng(0).integers(0, 256, (64, 113, 3), dtype=np.uint8)
     for goal_xy in [(3.0, 0.0), (2.0, 2.0), (1.0, -3.0)]:
@@ -121,22 +131,21 @@ def test_controller_policy_command_matches_the_hand_made_policy(tmp_path):
         ctl.tick(np.zeros((64, 64, 3), np.uint8), None, (0.0, 0.0), (1.0, 0.0))
 
 
-def test_controller_clamps_to_the_robot_preset(tmp_path):
+def test_controller_clamps_to_the_robot_preset(bundles):
     from halo_jax.robot.controller import build_controller
     from halo_jax.robot.presets import get_preset
 
-    ctl = build_controller(preset=get_preset("jackal"), bundle=str(make_policy_bundle(tmp_path / "p.msgpack")))
+    ctl = build_controller(preset=get_preset("jackal"), bundle=str(bundles[0]))
     np.testing.assert_allclose(ctl.clamp((5.0, -9.0)), (2.0, -2.0))
     np.testing.assert_allclose(ctl.clamp((-1.0, 0.5)), (0.0, 0.5))
     np.testing.assert_allclose(ctl.clamp((float("nan"), 0.5)), (0.0, 0.0))
 
 
-def test_halo_dwa_controller_scores_with_the_bundle(tmp_path):
+def test_halo_dwa_controller_scores_with_the_bundle(bundles):
     from halo_jax.robot.controller import build_controller
     from halo_jax.robot.presets import get_preset
 
-    ctl = build_controller(preset=get_preset("jackal"), reward=str(make_reward_bundle(tmp_path / "r.msgpack")),
-                           dwa=True)
+    ctl = build_controller(preset=get_preset("jackal"), reward=str(bundles[1]), dwa=True)
     frame = np.full((64, 113, 3), 128, np.uint8)
     cmd, _ = ctl.tick(frame, None, (0.0, 0.0), (4.0, 0.0))
     # From rest the dynamic window allows at most acc_v / control_hz = 0.4 m/s; heading straight on.
@@ -187,12 +196,12 @@ BAD = [
 
 
 @pytest.mark.parametrize("files,argv,match", BAD, ids=[str(i) for i in range(len(BAD))])
-def test_drive_refuses_bad_input_before_ros(tmp_path, bad_input, files, argv, match, monkeypatch):
+def test_drive_refuses_bad_input_before_ros(tmp_path, bad_input, bundles, files, argv, match, monkeypatch):
     import halo_jax.robot.rosenv as rosenv
 
     # Any ROS use would be a failure: the checks must come first.
     monkeypatch.setattr(rosenv, "import_ros", lambda: pytest.fail("ROS touched before the input was checked"))
-    p, r = make_policy_bundle(tmp_path / "p.msgpack"), make_reward_bundle(tmp_path / "r.msgpack")
+    p, r = bundles
     for name, text in files.items():
         (tmp_path / name).write_text(text)
     subs = {"p": str(p), "r": str(r)}
@@ -212,3 +221,20 @@ def test_sim_ros_refuses_bad_worlds(tmp_path, bad_input):
     bad_input.check(["sim-ros", "--world", str(bad)], inputs=[bad], match=r"w\.npz: world file lacks fields")
     bad_input.check(["sim-ros", "--scenario", "moon"], match=r"unknown world family 'moon'")
     bad_input.check(["sim-ros", "--scenario", "plaza", "--dt", "0"], match=r"--dt: bad value 0")
+
+
+@pytest.mark.parametrize("hw,size", [((720, 1280), 224), ((720, 1280), 56), ((480, 640), 224), ((64, 113), 56),
+                                     ((1280, 720), 224)])
+def test_crop_resized_is_the_feature_stage_transform(hw, size):
+    """The node's box resample against the feature stage's full resize + crop (eval_transform)."""
+    from halo_jax.data.features import EvalTransform, eval_transform
+    from halo_jax.robot.controller import crop_resized, resize_for
+
+    img = np.random.default_rng(hw[0]).integers(0, 256, (*hw, 3), dtype=np.uint8)
+    want = eval_transform(img, EvalTransform(resize_short=resize_for(size), crop=size)).astype(int)
+    got = crop_resized(img, size).astype(int)
+    assert got.shape == want.shape == (size, size, 3)
+    diff = np.abs(got - want)
+    assert diff.max() <= 2
+    if hw[0] < hw[1]:  # landscape cameras (every preset): all but a few values are identical
+        assert np.mean(diff > 0) < 1e-3

@@ -152,13 +152,20 @@ def _compare(ros, ref):
     assert abs(ros["time_s"] - t_ref) <= ARRIVAL_TOL_S, (ros["time_s"], t_ref)
     n = int(round(ros["time_s"] / ros["dt"])) + 1
     path = np.asarray(ros["poses"], np.float64)[:n, :2]
-    assert float(discrete_frechet(path, path_ref)) <= FRECHET_TOL_M
+    # The reference sampled as densely as the ROS run (0.05 s), so the discrete distance measures
+    # how far the paths are apart, not half the 0.2 s sample spacing (0.2 m at 2 m/s).
+    up = int(round(0.2 / ros["dt"]))
+    s = np.arange((len(path_ref) - 1) * up + 1) / up
+    dense = np.stack([np.interp(s, np.arange(len(path_ref)), path_ref[:, i]) for i in range(2)], -1)
+    fr = float(discrete_frechet(path, dense))
+    assert fr <= FRECHET_TOL_M, (fr, ros["time_s"], t_ref)
 
 
 def test_policy_bundle_reaches_the_goal_and_bags_extract(ros_env, easy, tmp_path):
+    from halo_jax.cli import main
     from halo_jax.data.episode import read_episode
-    from halo_jax.export import load_policy
     from halo_jax.data.topics import JACKAL
+    from halo_jax.export import load_policy
 
     drive_bag = tmp_path / "drive.bag"
     ros, summary = _closed_loop(ros_env, tmp_path, easy["dir"] / "world.npz",
@@ -172,9 +179,7 @@ def test_policy_bundle_reaches_the_goal_and_bags_extract(ros_env, easy, tmp_path
     times = EPOCH_S + np.asarray(ros["times"])
     for bag in (tmp_path / "sim_Jackal.bag", drive_bag):
         out = tmp_path / f"ep_{bag.stem}"
-        r = subprocess.run([*CLI, "extract", str(bag), "--out", str(out), "--robot", "jackal", "--no-progress"],
-                           env=ros_env, capture_output=True, text=True, timeout=240)
-        assert r.returncode == 0, r.stderr
+        assert main(["extract", str(bag), "--out", str(out), "--robot", "jackal", "--no-progress", "--workers", "1"]) == 0
         (ep_dir,) = sorted(out.glob("*_seg*"))
         ep = read_episode(ep_dir)
         assert len(ep) >= 10 and ep.image_hw == (64, 113)

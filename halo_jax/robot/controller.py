@@ -25,7 +25,7 @@ import numpy as np
 
 from halo_jax.errors import InputError
 
-__all__ = ["Controller", "build_controller", "image_from_raw", "feature_camera_check", "resize_for"]
+__all__ = ["Controller", "build_controller", "image_from_raw", "feature_camera_check", "resize_for", "crop_resized"]
 
 _RAW_ENCODINGS = {"rgb8": 3, "bgr8": 3, "mono8": 1, "rgba8": 4, "bgra8": 4}
 
@@ -49,6 +49,26 @@ def image_from_raw(data: bytes, height: int, width: int, encoding: str, step: in
     if encoding.startswith("bgr"):
         img = img[..., 2::-1]
     return np.ascontiguousarray(img[..., :3])
+
+
+def crop_resized(image: np.ndarray, size: int) -> np.ndarray:
+    """`eval_transform(image)`'s crop (short side -> resize_for(size), bicubic; centre `size` crop)
+    at about half the cost: PIL resamples only the source box that maps onto the crop. PIL places
+    output pixel i of a box at box_0 + (i + 1/2) * scale with the filter window clipped to the
+    whole image, so the crop's pixels get the taps of the full resize up to float rounding of the
+    box: a few values differ by one level (tests bound it; docs/robot.md gives the figures)."""
+    from PIL import Image
+
+    from halo_jax.data.features import EvalTransform
+
+    g = EvalTransform(resize_short=resize_for(size), crop=size).geometry(image.shape[0], image.shape[1])
+    rh, rw = g["resized_hw"]
+    t, l = g["crop_top"], g["crop_left"]
+    if (rh, rw) == image.shape[:2]:
+        return np.ascontiguousarray(image[t:t + size, l:l + size])
+    sy, sx = image.shape[0] / rh, image.shape[1] / rw
+    box = (l * sx, t * sy, (l + size) * sx, (t + size) * sy)
+    return np.asarray(Image.fromarray(image).resize((size, size), Image.Resampling.BICUBIC, box=box))
 
 
 def _close(a, b) -> bool:
@@ -105,7 +125,6 @@ class Controller:
     def decode(self, payload) -> np.ndarray:
         """bytes (JPEG / PNG) or an (H, W, 3) uint8 RGB array -> (S, S, 3) uint8 encoder crop."""
         from halo_jax.data.episode import decode_jpeg
-        from halo_jax.data.features import EvalTransform, eval_transform
 
         image = decode_jpeg(payload, where="camera frame") if isinstance(payload, (bytes, bytearray, memoryview)) \
             else np.asarray(payload)
@@ -114,7 +133,7 @@ class Controller:
         if abs(w / h - aspect) > 0.01 * aspect:
             raise ValueError(f"camera frame {w}x{h}: aspect ratio differs from the {self.camera.width}x"
                              f"{self.camera.height} camera the bundle was trained for")
-        return eval_transform(image, EvalTransform(resize_short=resize_for(self.image_size), crop=self.image_size))
+        return crop_resized(image, self.image_size)
 
     def encode(self, crop):
         return self._encode(crop)
@@ -161,7 +180,7 @@ class Controller:
 
 def build_controller(*, preset, bundle: str | None = None, reward: str | None = None, dwa: bool = False,
                      encoder: str | None = None, weights: str | None = None, pos_interp: str = "auto",
-                     camera_size: tuple[int, int] | None = None, dwa_config=None) -> Controller:
+                     camera_size: tuple[int, int] | None = None, dwa_config=None, encoder_fn=None) -> Controller:
     """Load and check everything a drive needs (InputError naming the bad file or flag).
 
     Args:
@@ -174,6 +193,8 @@ def build_controller(*, preset, bundle: str | None = None, reward: str | None = 
       camera_size: (width, height) of the robot's camera if not the preset's (the camera is the
         preset's scaled to it).
       dwa_config: the planners' `DWAConfig` (default: DWAConfig()).
+      encoder_fn: an encoder object to use instead of loading `encoder` by name (benchmarks:
+        ViT-S/14 with random weights); its image size and output shape are checked the same way.
     """
     import jax
     import jax.numpy as jnp
@@ -228,7 +249,13 @@ def build_controller(*, preset, bundle: str | None = None, reward: str | None = 
     enc = None
     if method != "dwa":
         feature_camera_check(camera, feature_camera, size, f"{where}: camera")
-        enc = _make_encoder(encoder, weights, size, shape, pos_interp)
+        if encoder_fn is not None:
+            enc = encoder_fn
+            if enc.image_size != size or tuple(enc.out_shape) != tuple(shape):
+                raise InputError(f"encoder_fn: {enc.name} does not give the bundle's {size} px -> {tuple(shape)}")
+            encoder = enc.name
+        else:
+            enc = _make_encoder(encoder, weights, size, shape, pos_interp)
         if method == "policy":
             act_fn = load_policy(bundle).mean_fn
         else:
