@@ -200,7 +200,13 @@ def test_drive_refuses_bad_input_before_ros(tmp_path, bad_input, bundles, files,
     import halo_jax.robot.rosenv as rosenv
 
     # Any ROS use would be a failure: the checks must come first.
-    monkeypatch.setattr(rosenv, "import_ros", lambda: pytest.fail("ROS touched before the input was checked"))
+    import halo_jax.robot.drive_node as drive_node
+
+    def touched(*a, **k):
+        pytest.fail("ROS touched before the input was checked")
+
+    monkeypatch.setattr(rosenv, "import_ros", touched)
+    monkeypatch.setattr(drive_node, "run_drive", touched)
     p, r = bundles
     for name, text in files.items():
         (tmp_path / name).write_text(text)

@@ -51,13 +51,13 @@ def run(args) -> int:
     if args.result is not None and not Path(args.result).parent.is_dir():
         raise InputError(f"--result: {Path(args.result).parent}: no such directory")
     if args.world is not None:
-        from halo_jax.sim.world import WorldShape, load_world
+        from halo_jax.sim.world import load_world
 
         if not Path(args.world).is_file():
             raise InputError(f"--world: {args.world}: no such file")
         world = load_world(args.world)
-        if world.start.shape != (3,) or world.terrain.shape != WorldShape().raster_hw:
-            raise InputError(f"--world: {args.world}: not a single world of the simulator's shapes")
+        if world.start.shape != (3,):
+            raise InputError(f"--world: {args.world}: holds a batch of worlds, not one")
     else:
         from halo_jax.sim.world import make_world
 
