@@ -112,6 +112,9 @@ def test_core_scan_timeout_when_the_planner_reads_the_scan():
     core.on_scan(0.9, np.ones(360))
     assert core.tick(1.0).reason == "drive"
     assert core.tick(1.15).reason == "stale scan"
+    core.on_scan(1.15, np.ones(360))
+    core.on_odom(1.15, 0, 0, 0, 0, 0)
+    assert core.tick(0.5).reason == "stale odometry"  # the clock jumped back: future stamps are not fresh
 
 
 def test_controller_policy_command_matches_the_hand_made_policy(bundles):

@@ -5,8 +5,9 @@ every control tick, returns a `Tick`: the command and why. The command is zero, 
 says so, when
 
 * no goal is set, or the goal is reached (within `goal_tolerance_m`; the goal is then cleared);
-* the odometry, the camera (policies, HALO+DWA) or the scan (LiDAR DWA) is missing or older
-  than its timeout, by the node's clock (sim time under `use_sim_time`);
+* the odometry, the camera (policies, HALO+DWA) or the scan (LiDAR DWA) is missing, or its
+  stamp is more than its timeout away from the node's clock (older, or in the future after the
+  clock jumped back; sim time under `use_sim_time`);
 * the camera frame cannot be used (undecodable, wrong aspect ratio);
 
 and otherwise it is the controller's command, clamped to the robot preset's limits. The ROS
@@ -114,7 +115,9 @@ class DriveCore:
         self.scan = (float(stamp), np.asarray(ranges, np.float32))
 
     def _fresh(self, item, timeout: float, now: float) -> bool:
-        return item is not None and now - item[0] <= timeout
+        # |age|: a stamp far in the future (the clock jumped back, a restarted simulator, a
+        # mis-set sensor clock) is as untrustworthy as an old one.
+        return item is not None and abs(now - item[0]) <= timeout
 
     def tick(self, now: float) -> Tick:
         t = self._decide(now)

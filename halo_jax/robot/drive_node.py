@@ -167,7 +167,9 @@ def run_drive(controller, preset, config: NodeConfig = NodeConfig(), *, dry_run:
             last_reason = tick.reason
         try:
             rate.sleep()
-        except (rospy.ROSInterruptException, rospy.ROSTimeMovedBackwardsException):
+        except rospy.ROSTimeMovedBackwardsException:  # e.g. the simulator restarted: keep going
+            rate = rospy.Rate(config.control_hz)
+        except rospy.ROSInterruptException:
             break
     summary = core.stats.summary()
     summary["dry_run"] = bool(dry_run)
