@@ -9,7 +9,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from halo_jax.errors import InputError
 from halo_jax.export import export_policy, export_reward
 from halo_jax.nn.policy import ActionScale, GaussianPolicy, NetworkConfig
 from halo_jax.nn.reward_model import RewardModel, RewardModelConfig, model_camera
