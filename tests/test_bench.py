@@ -15,6 +15,7 @@ from halo_jax.cli import main
 
 # Scripts parse these names and fields: changing one is a breaking change, not a refactor.
 WORKLOAD_FIELDS = {
+    "drive_tick": {"value", "unit", "shapes", "jpeg_bytes", "cases"},
     "dwa_plan": {"value", "unit", "shapes", "p50_ms_625"},  # plus its timing table (`**out`)
     "encoder": {"value", "unit", "shapes", "median_s", "min_s"},
     "extract": {"value", "unit", "shapes", "median_s", "frames_in_bag_per_s"},
@@ -34,7 +35,7 @@ def test_every_workload_is_registered_by_import():
     assert set(bench.workloads()) == set(WORKLOAD_FIELDS)
     # Every module of the package was found by walking it (no hand-kept list).
     mods = {m.rsplit(".", 1)[1] for m in bench.workload_modules()}
-    assert mods == {"encoder", "extract", "geometry", "planning", "reward", "rl", "sim"}
+    assert mods == {"drive", "encoder", "extract", "geometry", "planning", "reward", "rl", "sim"}
 
 
 def _returned_keys(fn) -> set[str]:
