@@ -41,8 +41,9 @@ def main(argv=None) -> int:
     from halo_jax.export import load_policy, load_reward
     from halo_jax.io import atomic_write_text
     from halo_jax.rl.common import Networks
-    from halo_jax.rl.train import fit
-    from halo_jax.rl.transitions import RewardConfig, build_offline_data
+    from halo_jax.rl.train import fit_policy
+    from halo_jax.rl.rewards import RewardConfig
+    from halo_jax.rl.transitions import build_offline_data
     from halo_jax.sim.expert import run_expert
 
     p = get_preset(args.preset)
@@ -67,7 +68,7 @@ def main(argv=None) -> int:
         if (out / name).exists():
             shutil.rmtree(out / name)  # train from scratch, so the wall time is the training's
         t0 = time.perf_counter()
-        res = fit(data, out / name, cfg, nets, transition_meta={"reward": "halo", "grid": grid}, progress=True)
+        res = fit_policy(data, out / name, cfg, nets, transition_meta={"reward": "halo", "grid": grid}, progress=True)
         wall = time.perf_counter() - t0
         last = res["history"][-1]
         rows[name] = {"train_s": wall, "s_per_update": wall / max(int(res["step"]), 1), "steps": int(res["step"]),

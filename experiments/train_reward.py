@@ -1,7 +1,9 @@
 """Train the HALO reward model (the paper's recipe by default): a thin wrapper over
-`halo_jax.reward.train.fit`, with the same flags as `halo-jax train-reward`.
+`halo_jax.reward.train.fit_reward`, with the same flags as `halo-jax train-reward`.
 
-    .venv/bin/python experiments/train_reward.py EPISODE_DIR... --out runs/reward [--epochs 200] [--resume]
+    .venv/bin/python experiments/train_reward.py EPISODE_DIR... --out runs/reward [--epochs 200]
+
+Rerun it with the same --out and flags to resume a stopped run.
 """
 
 import argparse
@@ -14,7 +16,9 @@ from halo_jax.errors import InputError
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_train_arguments(p)
-    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
+    p.add_argument("--resume", action="store_true",
+                   help="accepted and ignored (kept for old scripts): a run directory with checkpoints of the same "
+                        "configuration always resumes")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     try:

@@ -6,8 +6,7 @@ combines them and returns `(loss, info)` with scalar, namespaced info.
 
 from __future__ import annotations
 
-import dataclasses
-
+import flax.struct
 import jax
 import jax.numpy as jnp
 
@@ -21,9 +20,12 @@ __all__ = [
 ]
 
 
-@dataclasses.dataclass(frozen=True)
+@flax.struct.dataclass
 class LossWeights:
     """Weights and constants of the total reward loss (appendix, Sec. A.3.1).
+
+    A pytree: the three weights are leaves (floats, or traced arrays when a sweep varies them),
+    the two shape constants are static.
 
     Attributes:
       diversity: lambda_1 (paper: 2.0).
@@ -37,8 +39,8 @@ class LossWeights:
     diversity: float = 2.0
     l2: float = 0.01
     focal: float = 0.05
-    diversity_c: float = 0.5
-    focal_gamma: float = 2.0
+    diversity_c: float = flax.struct.field(pytree_node=False, default=0.5)
+    focal_gamma: float = flax.struct.field(pytree_node=False, default=2.0)
 
 
 def plackett_luce_loss(rewards, ranking) -> jnp.ndarray:
@@ -104,21 +106,17 @@ def l2_loss(rewards) -> jnp.ndarray:
     return jnp.sum(jnp.asarray(rewards, jnp.float32) ** 2, axis=-1)
 
 
-def halo_loss(rewards, actions, ranking, targets, weights: LossWeights = LossWeights(),
-              *, diversity_weight=None, l2_weight=None, focal_weight=None):
+def halo_loss(rewards, actions, ranking, targets, weights: LossWeights = LossWeights()):
     """L_total = L_PL + l1 L_div + l2 L_L2 + l3 L_focal, averaged over the batch.
 
-    The three `*_weight` keyword arguments override `weights` and may be traced arrays (a
-    vmapped sweep over lambda_1, say).
+    `weights` is a pytree: its lambdas may be traced arrays (a vmapped sweep over lambda_1, say).
 
     Args:
       rewards: (B, n) predicted; actions: (B, n, 2); ranking: (B, n) int; targets: (B, n) Pref.
     Returns:
       (loss scalar, info dict of scalars: loss/total, loss/pl, loss/div, loss/l2, loss/focal).
     """
-    l1 = weights.diversity if diversity_weight is None else diversity_weight
-    l2w = weights.l2 if l2_weight is None else l2_weight
-    l3 = weights.focal if focal_weight is None else focal_weight
+    l1, l2w, l3 = weights.diversity, weights.l2, weights.focal
     pl = jnp.mean(plackett_luce_loss(rewards, ranking))
     div = jnp.mean(diversity_loss(rewards, actions, weights.diversity_c))
     l2 = jnp.mean(l2_loss(rewards))

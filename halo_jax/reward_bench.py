@@ -19,8 +19,10 @@ def _batch(b: int, seed: int = 0):
     answers = rng.random((b, 5)) < 0.5
     answers[:, 4] = False
     acts, ranks, targets = preference_targets(refs, answers)
-    return {"features": jnp.asarray(rng.normal(size=(b, 256, 384)).astype(np.float16)),
-            "actions": jnp.asarray(acts), "rankings": jnp.asarray(ranks), "targets": jnp.asarray(targets)}
+    from halo_jax.reward.dataset import RewardBatch
+
+    return RewardBatch(features=jnp.asarray(rng.normal(size=(b, 256, 384)).astype(np.float16)),
+                       actions=jnp.asarray(acts), rankings=jnp.asarray(ranks), targets=jnp.asarray(targets))
 
 
 @workload("reward_train_step")
@@ -30,12 +32,12 @@ def bench_train_step() -> dict:
 
     import jax
 
-    from halo_jax.reward.train import TrainConfig, default_hparams, make_functions
+    from halo_jax.reward.train import RewardTrainConfig, default_reward_hparams, make_functions
 
-    cfg = TrainConfig(batch_size=64)
+    cfg = RewardTrainConfig(batch_size=64)
     batch = _batch(64)
     fns = make_functions(cfg, 64, 0)
-    state = jax.jit(fns.init)(jax.random.key(0), default_hparams(cfg), batch)
+    state = jax.jit(fns.init)(jax.random.key(0), default_reward_hparams(cfg), batch)
     key = fns.step_key(jax.random.key(1), 0)
     step = jax.jit(fns.step)
     # XLA's cost analysis counts a loop body once, so the FLOPs come from the one-chunk step.
@@ -57,14 +59,14 @@ def bench_infer() -> dict:
 
     model = RewardModel()
     batch = _batch(1)
-    params = jax.jit(model.init)(jax.random.key(0), batch["features"], batch["actions"])
+    params = jax.jit(model.init)(jax.random.key(0), batch.features, batch.actions)
 
     @jax.jit
     def score(params, f, a):
         return model.apply(params, f, a, train=False)
 
-    flops = compiled_flops(score.lower(params, batch["features"], batch["actions"]).compile())
-    times = time_calls(score, params, batch["features"], batch["actions"], warmup=3, repeats=30)
+    flops = compiled_flops(score.lower(params, batch.features, batch.actions).compile())
+    times = time_calls(score, params, batch.features, batch.actions, warmup=3, repeats=30)
     p50 = percentile(times, 50)
     return {"value": p50 * 1e3, "unit": "ms p50", "shapes": {"features": [1, 256, 384], "actions": [1, 25, 2]},
             "p90_ms": percentile(times, 90) * 1e3, "gflop": flops / 1e9, "gflop_s": flops / p50 / 1e9}
@@ -80,12 +82,12 @@ def bench_sweep() -> dict:
 
     from halo_jax.nn.reward_model import RewardModelConfig
     from halo_jax.reward.sweep import stack_runs, sweep_grid
-    from halo_jax.reward.train import TrainConfig, default_hparams, make_train
+    from halo_jax.reward.train import RewardTrainConfig, default_reward_hparams, make_reward_train
 
     model = RewardModelConfig(d_model=64, num_heads=2, num_layers=1, mlp_dim=128, head_hidden=(64, 64))
-    cfg = TrainConfig(model=model, batch_size=16, epochs=1, warmup_epochs=0, eval_batch_size=16)
+    cfg = RewardTrainConfig(model=model, batch_size=16, epochs=1, warmup_epochs=0, eval_batch_size=16)
     data = {"train": _batch(16 * 50, 1), "val": _batch(16, 2)}
-    train = make_train(cfg, data)
+    train = make_reward_train(cfg, data)
     runs = sweep_grid(cfg, [1e-4, 2e-4, 4e-4, 8e-4], [1.0, 2.0], [0])
     keys, hp = stack_runs(cfg, runs)
     vm = jax.jit(jax.vmap(train))
@@ -94,7 +96,7 @@ def bench_sweep() -> dict:
     # and multiply by how often a run takes them.
     fns = train.functions
     b0 = jax.tree.map(lambda x: x[:fns.batch_size], data["train"])
-    state = jax.eval_shape(fns.init, keys[0], default_hparams(cfg), b0)
+    state = jax.eval_shape(fns.init, keys[0], default_reward_hparams(cfg), b0)
     step_flops = compiled_flops(jax.jit(fns.step).lower(state, b0, fns.step_key(keys[0], 0)).compile())
     v0 = jax.tree.map(lambda x: x[:fns.eval_batch_size], data["val"])
     eval_flops = compiled_flops(jax.jit(fns.eval_sums).lower(state.params, state.hparams, v0,

@@ -20,11 +20,11 @@ def _iql_rate(grid: int) -> dict:
     agent = init_iql(jax.random.key(0), IQLConfig(), nets, grid)
     b = dummy_batch(nets.config, batch_size, grid)
     k = jax.random.split(jax.random.key(1), 4)
-    b["features"] = jax.random.normal(k[0], b["features"].shape).astype(jnp.float16)
-    b["next_features"] = jax.random.normal(k[1], b["features"].shape).astype(jnp.float16)
-    b["action"] = jax.random.uniform(k[2], b["action"].shape, minval=-1, maxval=1)
+    b = b.replace(features=jax.random.normal(k[0], b.features.shape).astype(jnp.float16))
+    b = b.replace(next_features=jax.random.normal(k[1], b.features.shape).astype(jnp.float16))
+    b = b.replace(action=jax.random.uniform(k[2], b.action.shape, minval=-1, maxval=1))
     if grid:
-        b["grid_actions"] = jax.random.uniform(k[3], b["grid_actions"].shape, minval=-1, maxval=1)
+        b = b.replace(grid_actions=jax.random.uniform(k[3], b.grid_actions.shape, minval=-1, maxval=1))
     step = jax.jit(iql_update, donate_argnums=0)
     # XLA's cost analysis counts a loop body once, so the FLOPs come from the one-chunk update.
     whole = agent.replace(config=dataclasses.replace(agent.config, micro_batch=0))

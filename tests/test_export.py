@@ -16,7 +16,6 @@ from halo_jax.cli import main
 from halo_jax.errors import InputError
 from halo_jax.export import export_reward, load_reward, read_reward_bundle
 from halo_jax.nn.reward_model import ActionGridConfig, RewardModel, RewardModelConfig, model_camera
-from reward_fixtures import make_episode
 
 TINY = RewardModelConfig(d_model=16, num_heads=2, num_layers=1, mlp_dim=32, head_hidden=(16, 16), camera="spot")
 
@@ -67,8 +66,8 @@ def test_corrupt_bundles_are_refused(tmp_path):
         load_reward(tmp_path / "missing.msgpack")
 
 
-def test_train_export_show_commands(tmp_path, capsys):
-    eps = [str(make_episode(tmp_path, f"e{i}", t=5, seed=i)) for i in range(2)]
+def test_train_export_show_commands(tmp_path, capsys, train_data):
+    eps = [str(train_data.make_episode(tmp_path, f"e{i}", t=5, seed=i)) for i in range(2)]
     out = tmp_path / "run"
     tiny = ["--d-model", "16", "--heads", "2", "--layers", "1", "--mlp-dim", "32"]
     assert main(["train-reward", *eps, "--out", str(out), "--epochs", "2", "--batch-size", "2",
@@ -76,11 +75,11 @@ def test_train_export_show_commands(tmp_path, capsys):
                  *tiny]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["epochs"] == 2 and (out / "curves.png").exists() and (out / "metrics.jsonl").exists()
-    # A second run into the same directory without --resume is refused, nothing changed.
+    # A second run into the same directory with another configuration is refused, nothing changed.
     before = sorted(p.name for p in (out / "checkpoints").iterdir())
     assert main(["train-reward", *eps, "--out", str(out), "--epochs", "2", "--no-progress", *tiny]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--resume" in err[0]
+    assert len(err) == 1 and "config.json: config.data.val_fraction is 0.5 in this run, 0.2 now" in err[0]
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == before
 
     bundle = tmp_path / "reward.msgpack"

@@ -118,7 +118,7 @@ def test_halo_loss_total_and_traced_weights():
     @jax.jit
     @chex.assert_max_traces(n=1)
     def weighted(l1):
-        return halo_loss(r, a, s, t, LossWeights(), diversity_weight=l1)[0]
+        return halo_loss(r, a, s, t, LossWeights(diversity=l1))[0]
 
     for l1 in [0.0, 1.0, 2.0]:
         val = float(weighted(jnp.float32(l1)))
@@ -126,3 +126,9 @@ def test_halo_loss_total_and_traced_weights():
                                           + 0.05 * info["loss/focal"]), rel=1e-5)
     grads = jax.grad(lambda x: halo_loss(x, a, s, t)[0])(jnp.asarray(r) * 1e3)
     assert np.all(np.isfinite(np.asarray(grads)))
+    # The weights are a pytree: its lambdas are leaves (vmappable), its constants static.
+    w = LossWeights(diversity=1.0, l2=2.0, focal=3.0, diversity_c=0.25)
+    assert jax.tree.leaves(w) == [1.0, 2.0, 3.0]
+    batched = jax.vmap(lambda ww: halo_loss(r, a, s, t, ww)[0])(
+        LossWeights(diversity=jnp.array([0.0, 2.0]), l2=jnp.array([0.01, 0.01]), focal=jnp.array([0.05, 0.05])))
+    np.testing.assert_allclose(np.asarray(batched), [float(weighted(jnp.float32(0.0))), float(total)], rtol=1e-5)

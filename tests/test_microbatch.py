@@ -1,4 +1,4 @@
-"""Gradient accumulation (halo_jax.microbatch): chunk counts, the strided split, and chunked
+"""Gradient accumulation (halo_jax.training.microbatch): chunk counts, the strided split, and chunked
 losses and gradients against the whole batch's (NumPy reference)."""
 
 import jax
@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from halo_jax.microbatch import accumulate, auto_micro_batch, combine_info, merge, num_chunks, split
+from halo_jax.training.microbatch import accumulate, auto_micro_batch, combine_info, merge, num_chunks, split
 
 
 @pytest.mark.parametrize("batch, micro, n_dev, want", [
@@ -36,16 +36,16 @@ def test_activation_estimate_tracks_xla_temp_size():
     """train_bytes_per_frame (which sizes the chunks) is within a factor of 2 of XLA's own
     temp-buffer size per frame for a reward-model training step."""
     from halo_jax.nn.reward_model import RewardModelConfig, train_bytes_per_frame
-    from halo_jax.reward.dataset import preference_targets
-    from halo_jax.reward.train import TrainConfig, default_hparams, make_functions
+    from halo_jax.reward.dataset import RewardBatch, preference_targets
+    from halo_jax.reward.train import RewardTrainConfig, default_reward_hparams, make_functions
 
     model = RewardModelConfig(d_model=32, num_heads=2, num_layers=1, mlp_dim=64, head_hidden=(16, 16))
-    cfg = TrainConfig(model=model, batch_size=8, micro_batch=0)
+    cfg = RewardTrainConfig(model=model, batch_size=8, micro_batch=0)
     rng = np.random.default_rng(0)
     acts, ranks, targets = preference_targets(np.tile([[0.8, 0.1]], (8, 1)), rng.random((8, 5)) < 0.5)
-    batch = {"features": np.zeros((8, 256, 384), np.float16), "actions": acts, "rankings": ranks, "targets": targets}
+    batch = RewardBatch(features=np.zeros((8, 256, 384), np.float16), actions=acts, rankings=ranks, targets=targets)
     fns = make_functions(cfg, 8, 0)
-    state = jax.eval_shape(fns.init, jax.random.key(0), default_hparams(cfg), batch)
+    state = jax.eval_shape(fns.init, jax.random.key(0), default_reward_hparams(cfg), batch)
     compiled = jax.jit(fns.step).lower(state, batch, fns.step_key(jax.random.key(1), 0)).compile()
     measured = compiled.memory_analysis().temp_size_in_bytes / 8
     estimate = train_bytes_per_frame(model, 25)

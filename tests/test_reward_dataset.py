@@ -9,13 +9,12 @@ import pytest
 from halo_jax.errors import InputError
 from halo_jax.preferences import action_grid, preference_ranking, preference_scores
 from halo_jax.reward.dataset import DatasetConfig, load_preference_dataset
-from reward_fixtures import make_episode, write_features_file
 
 
-def test_frames_references_and_targets(tmp_path):
+def test_frames_references_and_targets(tmp_path, train_data):
     answered = np.array([1, 1, 0, 1, 1, 0], bool)
-    e0 = make_episode(tmp_path, "e0", answered=answered, danger=(3, 4), corrective={3: (0.3, -0.48)}, seed=1)
-    e1 = make_episode(tmp_path, "e1", seed=2)
+    e0 = train_data.make_episode(tmp_path, "e0", answered=answered, danger=(3, 4), corrective={3: (0.3, -0.48)}, seed=1)
+    e1 = train_data.make_episode(tmp_path, "e1", seed=2)
     ds = load_preference_dataset([e0, e1], config=DatasetConfig(val_fraction=0.5, seed=0))
     # e0: frames 0, 1, 3 (4 is danger without a corrective: skipped); e1: all 6.
     e0_rows = np.flatnonzero(ds.episode_index == 0)
@@ -42,8 +41,8 @@ def test_frames_references_and_targets(tmp_path):
     np.testing.assert_array_equal(ds.gather_features(rows), f[ds.frame_index[rows]])
 
 
-def test_split_is_by_episode_and_fixed_by_seed(tmp_path):
-    eps = [make_episode(tmp_path, f"e{i}", t=3, seed=i, features=np.zeros((3, 256, 384))) for i in range(5)]
+def test_split_is_by_episode_and_fixed_by_seed(tmp_path, train_data):
+    eps = [train_data.make_episode(tmp_path, f"e{i}", t=3, seed=i, features=np.zeros((3, 256, 384))) for i in range(5)]
     a = load_preference_dataset(eps)
     b = load_preference_dataset(eps)
     assert a.val_episodes == b.val_episodes and len(a.val_episodes) == 1  # 20% of 5
@@ -54,31 +53,31 @@ def test_split_is_by_episode_and_fixed_by_seed(tmp_path):
     assert len(seeds) > 1
 
 
-def test_nan_features_are_refused(tmp_path):
+def test_nan_features_are_refused(tmp_path, train_data):
     f = np.zeros((4, 256, 384), np.float16)
     f[2, 10, 3] = np.nan
-    e0 = make_episode(tmp_path, "e0", t=4, features=f)
-    e1 = make_episode(tmp_path, "e1", t=4)
+    e0 = train_data.make_episode(tmp_path, "e0", t=4, features=f)
+    e1 = train_data.make_episode(tmp_path, "e1", t=4)
     with pytest.raises(InputError, match=r"features.npy: NaN or inf features at frame 2"):
         load_preference_dataset([e0, e1])
 
 
-def test_other_encoder_is_refused(tmp_path):
-    e0 = make_episode(tmp_path, "e0", t=3, encoder="dinov2_vitb14", features=np.zeros((3, 256, 384)))
+def test_other_encoder_is_refused(tmp_path, train_data):
+    e0 = train_data.make_episode(tmp_path, "e0", t=3, encoder="dinov2_vitb14", features=np.zeros((3, 256, 384)))
     with pytest.raises(InputError, match=r"features.json: .*dinov2_vitb14.*expects 'dinov2_vits14'"):
         load_preference_dataset([e0])
 
 
-def test_mismatched_lengths_are_refused(tmp_path):
-    e0 = make_episode(tmp_path, "e0", t=4)
-    write_features_file(e0, np.zeros((3, 256, 384)))
+def test_mismatched_lengths_are_refused(tmp_path, train_data):
+    e0 = train_data.make_episode(tmp_path, "e0", t=4)
+    train_data.write_features_file(e0, np.zeros((3, 256, 384)))
     with pytest.raises(InputError, match=r"features.npy: 3 feature frames for an episode of 4 frames"):
         load_preference_dataset([e0])
-    e1 = make_episode(tmp_path, "e1", t=4)
-    write_features_file(e1, np.zeros((4, 256, 100)))
+    e1 = train_data.make_episode(tmp_path, "e1", t=4)
+    train_data.write_features_file(e1, np.zeros((4, 256, 100)))
     with pytest.raises(InputError, match=r"patch features of shape \(256, 100\)"):
         load_preference_dataset([e1])
-    e2 = make_episode(tmp_path, "e2", t=4)
+    e2 = train_data.make_episode(tmp_path, "e2", t=4)
     meta = json.loads((e2 / "answers.json").read_text())
     meta["num_frames"] = 5
     (e2 / "answers.json").write_text(json.dumps(meta))
@@ -86,11 +85,11 @@ def test_mismatched_lengths_are_refused(tmp_path):
         load_preference_dataset([e2])
 
 
-def test_empty_splits_are_refused(tmp_path):
-    e0 = make_episode(tmp_path, "e0", t=3)
+def test_empty_splits_are_refused(tmp_path, train_data):
+    e0 = train_data.make_episode(tmp_path, "e0", t=3)
     with pytest.raises(InputError, match="at least 2 episodes"):
         load_preference_dataset([e0])
-    e1 = make_episode(tmp_path, "e1", t=3, answered=np.zeros(3, bool))
+    e1 = train_data.make_episode(tmp_path, "e1", t=3, answered=np.zeros(3, bool))
     # Two episodes, 50% split: whichever is validation, one side has no answered frame.
     with pytest.raises(InputError, match="split is empty"):
         load_preference_dataset([e0, e1], config=DatasetConfig(val_fraction=0.5))

@@ -11,29 +11,28 @@ import numpy as np
 from halo_jax.nn.reward_model import RewardModelConfig
 from halo_jax.reward.dataset import DatasetConfig, load_preference_dataset
 from halo_jax.reward.sweep import run_sweep, stack_runs, sweep_grid
-from halo_jax.reward.train import TrainConfig, make_train
-from reward_fixtures import write_free_side_episode
+from halo_jax.reward.train import RewardTrainConfig, make_reward_train
 
 MODEL = RewardModelConfig(d_model=16, num_heads=2, num_layers=0, mlp_dim=32, head_hidden=(16, 16),
                           transformer_dropout=0.0, head_dropout=0.0)
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _episodes(root):
-    return [write_free_side_episode(root, "a", 12, 0, MODEL), write_free_side_episode(root, "b", 8, 1, MODEL)]
+def _episodes(root, train_data):
+    return [train_data.write_free_side_episode(root, "a", 12, 0, MODEL), train_data.write_free_side_episode(root, "b", 8, 1, MODEL)]
 
 
-def test_vmapped_sweep_equals_separate_runs_and_writes_report(tmp_path):
-    eps = _episodes(tmp_path)
+def test_vmapped_sweep_equals_separate_runs_and_writes_report(tmp_path, train_data):
+    eps = _episodes(tmp_path, train_data)
     data_cfg = DatasetConfig(val_fraction=0.5, seed=0)
     ds = load_preference_dataset(eps, MODEL, data_cfg)
-    cfg = TrainConfig(model=MODEL, data=data_cfg, batch_size=4, epochs=2, warmup_epochs=1, t0_epochs=2,
+    cfg = RewardTrainConfig(model=MODEL, data=data_cfg, batch_size=4, epochs=2, warmup_epochs=1, t0_epochs=2,
                       eval_batch_size=8, patience_epochs=2)
     runs = sweep_grid(cfg, [1e-3, 5e-3], [0.0, 2.0], [0])
     assert len(runs) == 4
     rows, history, _ = run_sweep(cfg, ds, runs, tmp_path / "sweep")
     keys, hp = stack_runs(cfg, runs)
-    train = jax.jit(make_train(cfg, ds))
+    train = jax.jit(make_reward_train(cfg, ds))
     for i in (0, 3):
         _, h = train(keys[i], jax.tree.map(lambda x: x[i], hp))
         np.testing.assert_allclose(history["val/loss/total"][i], np.asarray(h["val/loss/total"]), rtol=1e-4, atol=1e-5)
@@ -45,8 +44,8 @@ def test_vmapped_sweep_equals_separate_runs_and_writes_report(tmp_path):
     assert (tmp_path / "sweep" / "sweep_curves.png").stat().st_size > 0
 
 
-def test_sweep_experiment_script_smoke(tmp_path, capsys):
-    eps = _episodes(tmp_path)
+def test_sweep_experiment_script_smoke(tmp_path, capsys, train_data):
+    eps = _episodes(tmp_path, train_data)
     spec = importlib.util.spec_from_file_location("sweep_reward", REPO / "experiments" / "sweep_reward.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

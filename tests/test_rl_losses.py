@@ -9,7 +9,7 @@ import pytest
 
 from halo_jax.nn.policy import NetworkConfig, gaussian_log_prob
 from halo_jax.nn.reward_model import RewardModelConfig
-from halo_jax.rl.common import Networks, dummy_batch, soft_update
+from halo_jax.rl.common import Networks, adam_step, dummy_batch
 from halo_jax.rl.iql import IQLConfig, actor_loss, expectile_loss, init_iql, iql_update, iql_update_k
 from halo_jax.rl.td3bc import TD3BCConfig, init_td3bc, td3bc_update, td3bc_update_k
 
@@ -34,23 +34,37 @@ def test_gaussian_log_prob_hand_value():
 
 def test_advantage_weighted_actor_loss_hand_value():
     b = dummy_batch(NETS.config, 3)
-    b["action"] = jnp.array([[0.1, -0.2], [0.5, 0.5], [-0.3, 0.0]])
-    params = NETS.policy.init(jax.random.key(0), b["features"], b["goal"])
+    b = b.replace(action=jnp.array([[0.1, -0.2], [0.5, 0.5], [-0.3, 0.0]]))
+    params = NETS.policy.init(jax.random.key(0), b.features, b.goal)
     adv = jnp.array([-1.0, 0.5, 10.0])
     loss, info = actor_loss(params, NETS, b, adv, 3.0, 100.0)
-    mean, log_std = NETS.policy.apply(params, b["features"], b["goal"])
+    mean, log_std = NETS.policy.apply(params, b.features, b.goal)
     mean, log_std = np.asarray(mean), np.asarray(log_std)
     std = np.exp(log_std)
-    nll = -np.sum(-0.5 * ((np.asarray(b["action"]) - mean) / std) ** 2 - log_std - 0.5 * np.log(2 * np.pi), -1)
+    nll = -np.sum(-0.5 * ((np.asarray(b.action) - mean) / std) ** 2 - log_std - 0.5 * np.log(2 * np.pi), -1)
     w = np.array([np.exp(-3.0), np.exp(1.5), 100.0])  # exp(3 * 10) is clamped at 100
     np.testing.assert_allclose(loss, np.mean(w * nll), rtol=1e-5)
     np.testing.assert_allclose(info["actor/exp_adv_mean"], w.mean(), rtol=1e-6)
 
 
-def test_soft_update_hand_value():
-    t = {"w": jnp.array([1.0, 2.0])}
-    o = {"w": jnp.array([3.0, -2.0])}
-    np.testing.assert_allclose(soft_update(t, o, 0.005)["w"], [1.01, 1.98], rtol=1e-6)
+def test_adam_step_with_a_traced_lr_is_optax_adam():
+    import optax
+
+    from halo_jax.rl.common import ADAM
+
+    params = {"w": jnp.array([1.0, -2.0, 0.5])}
+    grads = [{"w": jnp.array([0.3, -0.1, 2.0])}, {"w": jnp.array([-0.2, 0.4, 0.0])}]
+    ref_tx = optax.adam(3e-4)
+    p_ref, s_ref, p, s = params, ref_tx.init(params), params, ADAM.init(params)
+    step = jax.jit(adam_step)
+    for g in grads:
+        u, s_ref = ref_tx.update(g, s_ref, p_ref)
+        p_ref = optax.apply_updates(p_ref, u)
+        p, s = step(p, g, s, jnp.float32(3e-4))
+        np.testing.assert_array_equal(np.asarray(p["w"]), np.asarray(p_ref["w"]))
+    # The first Adam step moves every parameter with a non-zero gradient by lr against its sign.
+    p1, _ = step(params, grads[0], ADAM.init(params), jnp.float32(0.01))
+    np.testing.assert_allclose(p1["w"], [0.99, -1.99, 0.49], rtol=1e-5)
 
 
 
@@ -63,13 +77,13 @@ def _init(algo):
 def _batch(key, n=8, grid=0):
     b = dummy_batch(NETS.config, n, grid)
     k1, k2, k3, k4 = jax.random.split(key, 4)
-    b["features"] = jax.random.normal(k1, b["features"].shape)
-    b["next_features"] = jax.random.normal(k2, b["features"].shape)
-    b["action"] = jax.random.uniform(k3, (n, 2), minval=-1, maxval=1)
-    b["reward"] = jax.random.normal(k4, (n,))
+    b = b.replace(features=jax.random.normal(k1, b.features.shape))
+    b = b.replace(next_features=jax.random.normal(k2, b.features.shape))
+    b = b.replace(action=jax.random.uniform(k3, (n, 2), minval=-1, maxval=1))
+    b = b.replace(reward=jax.random.normal(k4, (n,)))
     if grid:
-        b["grid_actions"] = jax.random.uniform(k3, (n, grid, 2), minval=-1, maxval=1).at[:, grid // 2].set(b["action"])
-        b["grid_rewards"] = jax.random.normal(k4, (n, grid)).at[:, grid // 2].set(b["reward"])
+        b = b.replace(grid_actions=jax.random.uniform(k3, (n, grid, 2), minval=-1, maxval=1).at[:, grid // 2].set(b.action))
+        b = b.replace(grid_rewards=jax.random.normal(k4, (n, grid)).at[:, grid // 2].set(b.reward))
     return b
 
 
@@ -86,8 +100,8 @@ def test_iql_update_targets_and_value_step():
     assert any(not np.allclose(x[0], x[1]) for x in jax.tree.leaves(agent.critic))
     assert int(new.step) == 1
     # The value loss is the expectile loss of min target Q - V (recomputed here).
-    tq, v = jax.jit(lambda a: (twin_q(NETS.q, a.target_critic, b["features"], b["goal"], b["action"][:, None])[..., 0],
-                               NETS.value.apply(a.value, b["features"], b["goal"])))(agent)
+    tq, v = jax.jit(lambda a: (twin_q(NETS.q, a.target_critic, b.features, b.goal, b.action[:, None])[..., 0],
+                               NETS.value.apply(a.value, b.features, b.goal)))(agent)
     u = np.min(np.asarray(tq), 0) - np.asarray(v)
     np.testing.assert_allclose(info["value/loss"], np.mean(np.where(u < 0, 0.3, 0.7) * u * u), rtol=1e-5)
     np.testing.assert_allclose(info["actor/adv_mean"], u.mean(), rtol=1e-5, atol=1e-6)
@@ -120,8 +134,7 @@ def test_grid_q_loss_vmaps_over_the_grid():
     full = loss(b)
     singles = []
     for g in range(5):
-        bg = {k: v for k, v in b.items() if not k.startswith("grid")}
-        bg["action"], bg["reward"] = b["grid_actions"][:, g], b["grid_rewards"][:, g]
+        bg = b.replace(grid_actions=None, grid_rewards=None, action=b.grid_actions[:, g], reward=b.grid_rewards[:, g])
         singles.append(loss(bg))
     np.testing.assert_allclose(full, np.mean(singles), rtol=1e-5)
 
@@ -185,7 +198,7 @@ def _fast_update(algo):
     upd = iql_update_k if algo == "iql" else td3bc_update_k
 
     def fn(agent, key):
-        agent = agent.replace(config=FAST[algo])
+        agent = agent.replace(config=FAST[algo], hparams=FAST[algo].hparams())
         return upd(agent, data, bank, key, k=100, batch_size=32)
 
     return jax.jit(fn), jax.jit(jax.vmap(fn))
@@ -215,8 +228,8 @@ def test_vmapped_seeds_equal_separate_runs(algo):
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *agents)
     va, vinfo = vmapped(stacked, jnp.stack([jax.random.key(30), jax.random.key(40)]))
     b = _batch(jax.random.key(5))
-    q = jax.jit(lambda c: twin_q(NETS.q, c, b["features"], b["goal"], b["action"][:, None]))
-    pi = jax.jit(lambda p: NETS.policy.apply(p, b["features"], b["goal"])[0])
+    q = jax.jit(lambda c: twin_q(NETS.q, c, b.features, b.goal, b.action[:, None]))
+    pi = jax.jit(lambda p: NETS.policy.apply(p, b.features, b.goal)[0])
     # 100 Adam steps amplify float reassociation (vmap batches the matmuls differently), so the
     # first updates match closely, the final outputs to 5e-2, while the two seeds themselves differ by far more.
     qs = [q(jax.tree.map(lambda x: x[i], va.critic)) for i in range(2)]

@@ -3,22 +3,10 @@
 import numpy as np
 import pytest
 
-from halo_jax.data.episode import read_episode, write_episode
 from halo_jax.nn.policy import ActionScale
-from halo_jax.rl.transitions import (RewardConfig, TransitionConfig, build_offline_data, goal_in_frame,
-                                     hindsight_goals)
-
-
-def _straight_episode(tmp_path, name, n=40, speed=1.0, dt=0.2, scan=True):
-    t = np.arange(n) * dt
-    pose = np.stack([speed * t, np.zeros(n), np.zeros(n)], -1)
-    angles = np.linspace(-np.pi / 2, np.pi / 2, 9).astype(np.float32)
-    ranges = np.full((n, 9), np.inf, np.float32)
-    ranges[:, 4] = 3.0  # an obstacle 3 m straight ahead in every frame
-    write_episode(tmp_path / name, stamps=t, pose=pose, v=np.full(n, speed), omega=np.zeros(n),
-                  images=[np.zeros((8, 8, 3), np.uint8)] * n, scan=ranges if scan else None,
-                  scan_angles=angles if scan else None, meta={})
-    return read_episode(tmp_path / name)
+from halo_jax.rl.goals import goal_in_frame, hindsight_goals
+from halo_jax.rl.rewards import RewardConfig
+from halo_jax.rl.transitions import TransitionConfig, build_offline_data
 
 
 def test_goal_in_frame_hand_value():
@@ -58,13 +46,13 @@ def test_action_normalisation_by_robot_limits():
     np.testing.assert_allclose(s.denormalize(s.normalize(np.array([0.4, -0.3]))), [0.4, -0.3], atol=1e-6)
 
 
-def test_her_relabel_matches_the_planning_reward_and_grid(tmp_path):
+def test_her_relabel_matches_the_planning_reward_and_grid(tmp_path, train_data):
     import jax.numpy as jnp
 
     from halo_jax.planning.costs import CostConfig, hand_engineered_reward
     from halo_jax.robots import RobotConfig
 
-    eps = [_straight_episode(tmp_path, f"e{i}") for i in range(3)]
+    eps = [train_data.straight_episode(tmp_path, f"e{i}") for i in range(3)]
     feats = [np.zeros((len(e), 16, 8), np.float16) for e in eps]
     data = build_offline_data(eps, feats, TransitionConfig(grid_augmentation=True), RewardConfig(kind="her"))
     assert len(data.train) + len(data.val) == 3 * 39 and len(data.val) == 39  # one validation episode
@@ -80,9 +68,32 @@ def test_her_relabel_matches_the_planning_reward_and_grid(tmp_path):
     np.testing.assert_allclose(t.grid_actions[:, 12], t.action)
     assert t.grid_actions.shape[1:] == (25, 2)
 
+    # The split is the shared by-episode rule, the reward dataset's: same seed, same episodes.
+    from halo_jax.data.split import split_episodes
 
-def test_halo_relabel_geometric_part_plus_fifth_of_the_learned_reward(tmp_path):
-    eps = [_straight_episode(tmp_path, "e0", scan=False)]
+    val_eps = split_episodes(3, 0.2, 0)
+    assert sorted(set(np.unique(data.val.episode).tolist())) == list(val_eps)
+    assert data.meta["val_episodes"] == [str(eps[i].path) for i in val_eps]
+
+    # save / load: every array and the meta come back; a damaged file is one InputError.
+    from halo_jax.errors import InputError
+    from halo_jax.rl.transitions import OfflineData
+
+    data.save(tmp_path / "halo.npz")
+    back = OfflineData.load(tmp_path / "halo.npz", data.bank, data.scale)
+    assert back.meta == data.meta
+    for part in ("train", "val"):
+        for f in ("frame", "goal", "action", "reward", "grid_actions", "grid_rewards", "future", "has_future"):
+            np.testing.assert_array_equal(getattr(getattr(back, part), f), getattr(getattr(data, part), f))
+    (tmp_path / "bad.npz").write_bytes(b"PK\x03\x04 truncated")
+    with pytest.raises(InputError, match="bad.npz: not a readable offline data set"):
+        OfflineData.load(tmp_path / "bad.npz", data.bank, data.scale)
+    with pytest.raises(InputError, match="frames point past the feature bank"):
+        OfflineData.load(tmp_path / "halo.npz", data.bank[:10], data.scale)
+
+
+def test_halo_relabel_geometric_part_plus_fifth_of_the_learned_reward(tmp_path, train_data):
+    eps = [train_data.straight_episode(tmp_path, "e0", scan=False)]
     feats = [np.random.default_rng(0).normal(size=(len(eps[0]), 16, 8)).astype(np.float16)]
 
     def score(features, actions):  # a stand-in learned reward: mean feature + speed
@@ -99,10 +110,10 @@ def test_halo_relabel_geometric_part_plus_fifth_of_the_learned_reward(tmp_path):
     np.testing.assert_allclose(t.reward, -(0.2 * d_goal + theta) + 0.2 * learned, rtol=1e-4, atol=1e-4)
 
 
-def test_bad_inputs_raise_input_errors(tmp_path):
+def test_bad_inputs_raise_input_errors(tmp_path, train_data):
     from halo_jax.errors import InputError
 
-    ep = _straight_episode(tmp_path, "noscan", scan=False)
+    ep = train_data.straight_episode(tmp_path, "noscan", scan=False)
     with pytest.raises(InputError, match="scan"):
         build_offline_data([ep], [np.zeros((len(ep), 16, 8), np.float16)], TransitionConfig(), RewardConfig(kind="her"))
     with pytest.raises(InputError, match="reward bundle"):

@@ -5,9 +5,9 @@
     extract    bags -> episodes (`halo_jax.data.extract.extract_bag`, the path real SCAND bags take)
     answer     the oracle answers the five questions for every frame (`annotate_extracted`)
     features   frozen patch features of every frame (`halo_jax.data.features.write_features`)
-    reward     train the reward model (`halo_jax.reward.train.fit`) and export its bundle
+    reward     train the reward model (`halo_jax.reward.train.fit_reward`) and export its bundle
     relabel    transitions with hindsight goals, relabelled with the HALO and the HER reward
-    policy_*   IQL and TD3-BC on each reward (`halo_jax.rl.train.fit`), exported as bundles
+    policy_*   IQL and TD3-BC on each reward (`halo_jax.rl.train.fit_policy`), exported as bundles
     evaluate   closed loop in the three unseen scenarios (`halo_jax.benchmark.evaluate`)
     report     table.md / table.csv, plots, heat-maps, curves, summary (`halo_jax.benchmark.report`)
 
@@ -320,13 +320,13 @@ def stage_reward(ctx: BenchmarkContext) -> dict:
     """Train the reward model on the oracle's answers and export its bundle."""
     from halo_jax.export import export_reward
     from halo_jax.reward.dataset import load_preference_dataset
-    from halo_jax.reward.train import fit
+    from halo_jax.reward.train import fit_reward
 
     p = ctx.preset
     cfg = p.reward
     ds = load_preference_dataset(_episode_dirs(ctx), cfg.model, cfg.data)
     with _atomic_dir(ctx.path("reward")) as tmp:
-        out = fit(cfg, ds, tmp, key=_key(p.seed, 10), progress=ctx.progress)
+        out = fit_reward(cfg, ds, tmp, key=_key(p.seed, 10), progress=ctx.progress)
         state = out["state"]
         hist = out["history"]
         best = min((h for h in hist if "val/loss/total" in h), key=lambda h: h["val/loss/total"], default=None)
@@ -346,41 +346,13 @@ def stage_reward(ctx: BenchmarkContext) -> dict:
     return {**meta, "frames": len(ds), "train_frames": int((~ds.is_val).sum())}
 
 
-def _offline_arrays(data) -> dict:
-    out = {}
-    for part in ("train", "val"):
-        t = getattr(data, part)
-        for f in dataclasses.fields(t):
-            v = getattr(t, f.name)
-            if v is not None:
-                out[f"{part}/{f.name}"] = v
-    return out
-
-
-def _save_offline(path: Path, data) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as fh:
-        np.savez(fh, **_offline_arrays(data), meta=np.asarray(json.dumps(data.meta, default=str)))
-    os.replace(tmp, path)
-
-
 def _load_offline(ctx: BenchmarkContext, kind: str):
     """The relabelled transitions of `kind` over the feature bank of all episodes, in index order."""
     from halo_jax.data.features import read_features
-    from halo_jax.rl.transitions import OfflineData, Transitions
+    from halo_jax.rl.transitions import OfflineData
 
-    path = ctx.path("offline", f"{kind}.npz")
-    with np.load(path) as z:
-        arrays = {k: z[k] for k in z.files}
-    meta = json.loads(str(arrays.pop("meta")))
-    parts = {}
-    for part in ("train", "val"):
-        fields = {f.name: arrays.get(f"{part}/{f.name}") for f in dataclasses.fields(Transitions)}
-        parts[part] = Transitions(**fields)
-    feats = [np.asarray(read_features(d)[0]) for d in _episode_dirs(ctx)]
-    bank = np.concatenate(feats, 0)
-    return OfflineData(bank=bank, train=parts["train"], val=parts["val"],
-                       scale=ctx.preset.transitions.action_scale, meta=meta)
+    bank = np.concatenate([np.asarray(read_features(d)[0]) for d in _episode_dirs(ctx)], 0)
+    return OfflineData.load(ctx.path("offline", f"{kind}.npz"), bank, ctx.preset.transitions.action_scale)
 
 
 def stage_relabel(ctx: BenchmarkContext) -> dict:
@@ -388,7 +360,8 @@ def stage_relabel(ctx: BenchmarkContext) -> dict:
     from halo_jax.data.episode import read_episode
     from halo_jax.data.features import read_features
     from halo_jax.export import load_reward
-    from halo_jax.rl.transitions import RewardConfig, build_offline_data
+    from halo_jax.rl.rewards import RewardConfig
+    from halo_jax.rl.transitions import build_offline_data
 
     p = ctx.preset
     dirs = _episode_dirs(ctx)
@@ -402,7 +375,7 @@ def stage_relabel(ctx: BenchmarkContext) -> dict:
                 data = build_offline_data(episodes, feats, p.transitions, RewardConfig(kind=kind),
                                           score=score.score if kind == "halo" else None,
                                           meta={"reward_bundle": "bundles/reward.msgpack" if kind == "halo" else None})
-                _save_offline(tmp / f"{kind}.npz", data)
+                data.save(tmp / f"{kind}.npz")
                 r = np.asarray(data.train.reward)
                 info[kind] = {"train": len(data.train), "val": len(data.val), "reward_mean": float(r.mean()),
                               "reward_std": float(r.std())}
@@ -415,19 +388,19 @@ def _policy_stage(name: str):
 
     def stage(ctx: BenchmarkContext) -> dict:
         from halo_jax.rl.common import Networks
-        from halo_jax.rl.train import fit
+        from halo_jax.rl.train import fit_policy
 
         p = ctx.preset
         data = _load_offline(ctx, kind)
         cfg = p.iql if algo == "iql" else p.td3bc
         nets = Networks(p.networks, camera=p.encoder_camera)
         with _atomic_dir(ctx.path("policies", f"{kind}_{algo}")) as tmp:
-            out = fit(data, tmp, cfg, nets, transition_meta={"reward": kind, "preset": p.name}, progress=ctx.progress)
+            out = fit_policy(data, tmp, cfg, nets, transition_meta={"reward": kind, "preset": p.name}, progress=ctx.progress)
             hist = out["history"]
             last = hist[-1] if hist else {}
             if not out.get("bundles"):
                 raise InputError(f"policies/{kind}_{algo}: training stopped before its last update; no bundle")
-            bundle_name = Path(out["bundles"][0]).name  # the first seed's policy bundle, exported by fit
+            bundle_name = Path(out["bundles"][0]).name  # the first seed's policy bundle, exported by fit_policy
         bundles = ctx.path("bundles")
         bundles.mkdir(exist_ok=True)
         tmpb = bundles / f".{kind}_{algo}.msgpack.tmp"

@@ -35,9 +35,9 @@ from halo_jax.nn.policy import ActionScale, NetworkConfig
 from halo_jax.nn.reward_model import ActionGridConfig, RewardModelConfig
 from halo_jax.planning.dwa import DWAConfig
 from halo_jax.reward.dataset import DatasetConfig
-from halo_jax.reward.train import TrainConfig as RewardTrainConfig
+from halo_jax.reward.train import RewardTrainConfig
 from halo_jax.rl.transitions import TransitionConfig
-from halo_jax.rl.train import TrainConfig as RLTrainConfig
+from halo_jax.rl.train import PolicyTrainConfig
 from halo_jax.robots import RobotConfig
 
 __all__ = ["DriveConfig", "EvalConfig", "BenchmarkPreset", "PRESETS", "get_preset", "preset_names"]
@@ -123,10 +123,10 @@ class BenchmarkPreset:
       image_px: side of the encoder's input crop (px; paper: 224).
       resize_px: short side before the crop (px; paper: 256, DINOv2's eval transform).
       drives, extract: training data (`DriveConfig`, `ExtractConfig`).
-      reward: reward-model training (`halo_jax.reward.train.TrainConfig`, model included).
+      reward: reward-model training (`halo_jax.reward.train.RewardTrainConfig`, model included).
       transitions: hindsight goals and relabelling (`TransitionConfig`).
       networks: policy / V / Q shapes (`NetworkConfig`).
-      iql, td3bc: offline-RL loop settings (`halo_jax.rl.train.TrainConfig`), one per algorithm.
+      iql, td3bc: offline-RL loop settings (`halo_jax.rl.train.PolicyTrainConfig`), one per algorithm.
       dwa: the DWA and HALO+DWA planners (`DWAConfig`).
       eval: the closed-loop evaluation (`EvalConfig`).
       feature_batch: frames per encoder call in the feature stage.
@@ -144,8 +144,8 @@ class BenchmarkPreset:
     reward: RewardTrainConfig
     transitions: TransitionConfig
     networks: NetworkConfig
-    iql: RLTrainConfig
-    td3bc: RLTrainConfig
+    iql: PolicyTrainConfig
+    td3bc: PolicyTrainConfig
     dwa: DWAConfig
     eval: EvalConfig
     feature_batch: int = 16
@@ -204,9 +204,9 @@ def _tiny() -> BenchmarkPreset:
                                  checkpoint_every=10_000, plot_every=1, learning_rate=1e-3),
         transitions=TransitionConfig(robot="jackal", hold_frames=(5, 20), seed=0),
         networks=NetworkConfig(trunk=trunk, hidden=(32, 32), action_scale=_jackal_scale()),
-        iql=RLTrainConfig(algo="iql", steps=40, batch_size=32, updates_per_call=20, eval_every=20,
+        iql=PolicyTrainConfig(algo="iql", steps=40, batch_size=32, updates_per_call=20, eval_every=20,
                           checkpoint_every=40),
-        td3bc=RLTrainConfig(algo="td3bc", steps=40, batch_size=32, updates_per_call=20, eval_every=20,
+        td3bc=PolicyTrainConfig(algo="td3bc", steps=40, batch_size=32, updates_per_call=20, eval_every=20,
                             checkpoint_every=40),
         dwa=DWAConfig(),
         eval=EvalConfig(trials=2, time_limit_s=6.0),
@@ -232,9 +232,9 @@ def _demo() -> BenchmarkPreset:
                                  checkpoint_every=100_000, plot_every=5, learning_rate=1e-3),
         transitions=TransitionConfig(robot="jackal", seed=0),
         networks=NetworkConfig(trunk=trunk, hidden=(256, 256), action_scale=_jackal_scale()),
-        iql=RLTrainConfig(algo="iql", steps=1000, batch_size=64, updates_per_call=100, eval_every=500,
+        iql=PolicyTrainConfig(algo="iql", steps=1000, batch_size=64, updates_per_call=100, eval_every=500,
                           checkpoint_every=1000),
-        td3bc=RLTrainConfig(algo="td3bc", steps=1000, batch_size=64, updates_per_call=100, eval_every=500,
+        td3bc=PolicyTrainConfig(algo="td3bc", steps=1000, batch_size=64, updates_per_call=100, eval_every=500,
                             checkpoint_every=1000),
         dwa=DWAConfig(),
         eval=EvalConfig(trials=10, time_limit_s=40.0),
@@ -253,8 +253,8 @@ def _paper() -> BenchmarkPreset:
         reward=RewardTrainConfig(model=model, data=DatasetConfig(val_fraction=0.2, seed=0)),  # paper: 200 epochs, bs 256
         transitions=TransitionConfig(robot="jackal", seed=0),
         networks=NetworkConfig(trunk=trunk, action_scale=_jackal_scale()),
-        iql=RLTrainConfig(algo="iql", steps=100_000),
-        td3bc=RLTrainConfig(algo="td3bc", steps=100_000),
+        iql=PolicyTrainConfig(algo="iql", steps=100_000),
+        td3bc=PolicyTrainConfig(algo="td3bc", steps=100_000),
         dwa=DWAConfig(),
         eval=EvalConfig(trials=10, time_limit_s=60.0),
         feature_batch=16, heatmap_frames=6,

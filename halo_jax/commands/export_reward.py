@@ -23,14 +23,14 @@ def run(args) -> int:
 
     from halo_jax.errors import InputError
     from halo_jax.export import export_reward
-    from halo_jax.reward.train import TrainConfig, load_checkpoint
+    from halo_jax.reward.train import RewardTrainConfig, load_checkpoint
 
     out = Path(args.out)
     if out.is_dir():
         raise InputError(f"{out}: is a directory; OUT is the bundle file to write")
     state, meta = load_checkpoint(args.checkpoint, args.step)
     try:
-        config = TrainConfig.from_dict(meta["config"])
+        config = RewardTrainConfig.from_dict(meta["config"])
         params = state["params" if args.last else "best_params"]
     except (KeyError, TypeError, ValueError) as err:
         raise InputError(f"{args.checkpoint}: checkpoint lacks its config or parameters ({err})") from None

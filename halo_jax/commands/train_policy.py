@@ -6,10 +6,11 @@ from __future__ import annotations
 def register(sub) -> None:
     p = sub.add_parser("train-policy", help="train goal-conditioned offline policies (IQL / TD3-BC) on episodes",
                        description="Relabel episodes' transitions with the HALO reward (or the hand-engineered "
-                                   "LiDAR reward) and train IQL or TD3-BC, several seeds in one vmap. Resumes "
-                                   "from OUT's checkpoint; writes metrics.jsonl, curves.png, policy_seed*.msgpack.")
+                                   "LiDAR reward) and train IQL or TD3-BC, several seeds in one vmap. Rerunning "
+                                   "with the same OUT and flags resumes a stopped run; writes metrics.jsonl, curves.png, policy_seed*.msgpack.")
     p.add_argument("episodes", nargs="+", help="episode directories (with features.npy)")
-    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--out", required=True, help="run directory; one that holds a checkpoint of the same configuration "
+                                                "is resumed, of another refused")
     p.add_argument("--algo", choices=["iql", "td3bc"], default="iql")
     p.add_argument("--reward", choices=["halo", "her"], default="halo")
     p.add_argument("--reward-bundle", help="exported reward bundle (required for --reward halo)")
@@ -31,16 +32,17 @@ def run(args) -> int:
     import json
 
     from halo_jax.errors import InputError
-    from halo_jax.rl.train import TrainConfig
+    from halo_jax.rl.train import PolicyTrainConfig
     from halo_jax.robots import RobotConfig
 
     try:
         RobotConfig.preset(args.robot)
     except ValueError as err:
         raise InputError(f"--robot: {err}") from None
-    if args.batch_size <= 0:
-        raise InputError(f"--batch-size: must be > 0, got {args.batch_size}")
-    config = TrainConfig(algo=args.algo, steps=args.steps, batch_size=args.batch_size,
+    from halo_jax.training.run import check_out_dir
+
+    check_out_dir(args.out)
+    config = PolicyTrainConfig(algo=args.algo, steps=args.steps, batch_size=args.batch_size,
                          updates_per_call=args.updates_per_call, seeds=tuple(args.seeds),
                          eval_every=args.eval_every, checkpoint_every=args.checkpoint_every,
                          micro_batch=args.micro_batch)

@@ -8,7 +8,8 @@ def add_train_arguments(p) -> None:
     p.add_argument("episodes", nargs="+", metavar="EPISODE_DIR",
                    help="episode directories with answers.json and features.npy/features.json")
     p.add_argument("--out", required=True, metavar="DIR",
-                   help="run directory: metrics.jsonl, curves.png, config.json, checkpoints/")
+                   help="run directory: metrics.jsonl, curves.png, config.json, checkpoints/; one that holds a "
+                        "checkpoint of the same configuration is resumed, of another refused")
     p.add_argument("--epochs", type=int, default=200, help="epochs (paper: 200)")
     p.add_argument("--batch-size", type=int, default=256, help="frames per step, 25 actions each (paper: 256)")
     p.add_argument("--lr", type=float, default=2e-4, help="AdamW learning rate (paper: 2e-4)")
@@ -35,20 +36,24 @@ def add_train_arguments(p) -> None:
 
 
 def train_config_from_args(args):
-    """TrainConfig from the parsed flags."""
+    """RewardTrainConfig from the parsed flags."""
     import dataclasses
 
     from halo_jax.errors import InputError
     from halo_jax.losses import LossWeights
     from halo_jax.nn.reward_model import RewardModelConfig
     from halo_jax.reward.dataset import DatasetConfig
-    from halo_jax.reward.train import TrainConfig
+    from halo_jax.reward.train import RewardTrainConfig
 
     for name in ("epochs", "batch_size", "checkpoint_every", "t0", "t_mult", "patience"):
         if getattr(args, name) < 1:
             raise InputError(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
     if not args.lr > 0:
         raise InputError(f"--lr: must be > 0, got {args.lr}")
+    for flag, name, low in (("--d-model", "d_model", 1), ("--layers", "layers", 0), ("--heads", "heads", 1),
+                            ("--mlp-dim", "mlp_dim", 1)):
+        if getattr(args, name) is not None and getattr(args, name) < low:
+            raise InputError(f"{flag}: must be >= {low}, got {getattr(args, name)}")
     model = RewardModelConfig(camera=args.camera)
     shrink = {k: v for k, v in (("d_model", args.d_model), ("num_layers", args.layers),
                                 ("num_heads", args.heads), ("mlp_dim", args.mlp_dim)) if v is not None}
@@ -56,7 +61,7 @@ def train_config_from_args(args):
         model = dataclasses.replace(model, **shrink)
     except ValueError as err:
         raise InputError(f"model: {err}") from None
-    return TrainConfig(
+    return RewardTrainConfig(
         model=model, data=DatasetConfig(val_fraction=args.val_fraction, seed=args.seed),
         loss=LossWeights(diversity=args.lambda_div, l2=args.lambda_l2, focal=args.lambda_focal),
         learning_rate=args.lr, weight_decay=args.weight_decay, batch_size=args.batch_size, epochs=args.epochs,
@@ -70,9 +75,12 @@ def register(sub) -> None:
         description="Train the reward model (Plackett-Luce + diversity, L2 and focal terms) on the "
                     "answered frames of the episodes, 20%% of the episodes held out for validation "
                     "and early stopping. Writes OUT/metrics.jsonl, OUT/curves.png and orbax "
-                    "checkpoints in OUT/checkpoints; --resume continues a stopped run exactly.")
+                    "checkpoints in OUT/checkpoints. Rerunning with the same OUT and flags resumes a "
+                    "stopped run exactly where it stopped.")
     add_train_arguments(p)
-    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
+    p.add_argument("--resume", action="store_true",
+                   help="accepted and ignored (kept for old scripts): a run directory with checkpoints of the same "
+                        "configuration always resumes")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -81,16 +89,14 @@ def run(args) -> int:
     import json
     from pathlib import Path
 
-    from halo_jax.errors import InputError
     from halo_jax.reward.dataset import load_preference_dataset
-    from halo_jax.reward.train import CHECKPOINT_DIR, fit
+    from halo_jax.reward.train import fit_reward
+    from halo_jax.training.run import check_out_dir
 
     config = train_config_from_args(args)
-    out = Path(args.out)
-    if not args.resume and (out / CHECKPOINT_DIR).is_dir() and any((out / CHECKPOINT_DIR).iterdir()):
-        raise InputError(f"--out: {out} already holds checkpoints (pass --resume to continue, or pick another --out)")
+    out = check_out_dir(args.out)
     dataset = load_preference_dataset(args.episodes, config.model, config.data)
-    result = fit(config, dataset, out, resume=args.resume, data_path=args.data_path, progress=not args.no_progress)
+    result = fit_reward(config, dataset, out, data_path=args.data_path, progress=not args.no_progress)
     state, history = result["state"], result["history"]
     last = history[-1] if history else {}
     print(json.dumps({"out": str(out), "steps": int(state.step), "epochs": len(history),

@@ -154,7 +154,7 @@ def train_bytes_per_frame(config: RewardModelConfig, n_actions: int) -> int:
     their block-Toeplitz operands), times 1.3 for XLA's transients. Within 10% of XLA:CPU's
     `memory_analysis()` temp size per frame for the paper's and the demo's reward-model steps
     and within a factor of 2 for the IQL critics (tests check a factor of 2). The gradient
-    chunking of `halo_jax.microbatch` sizes its chunks from it.
+    chunking of `halo_jax.training.microbatch` sizes its chunks from it.
     """
     n, d, m, h = config.num_patches, config.d_model, config.mlp_dim, config.num_heads
     layer = n * (10 * d + 2 * m) + 2 * h * n * n

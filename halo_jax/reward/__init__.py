@@ -11,9 +11,9 @@ _EXPORTS = {
     "DatasetConfig": "halo_jax.reward.dataset",
     "PreferenceDataset": "halo_jax.reward.dataset",
     "load_preference_dataset": "halo_jax.reward.dataset",
-    "TrainConfig": "halo_jax.reward.train",
-    "make_train": "halo_jax.reward.train",
-    "fit": "halo_jax.reward.train",
+    "RewardTrainConfig": "halo_jax.reward.train",
+    "make_reward_train": "halo_jax.reward.train",
+    "fit_reward": "halo_jax.reward.train",
     "run_sweep": "halo_jax.reward.sweep",
 }
 

@@ -18,10 +18,12 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
+import flax.struct
 import numpy as np
 
+from halo_jax.data.split import split_episodes
 from halo_jax.errors import InputError
 from halo_jax.nn.reward_model import ActionGridConfig, RewardModelConfig
 
@@ -72,6 +74,23 @@ def preference_targets(references, answers, grid: ActionGridConfig = ActionGridC
         return (np.zeros((0, a, 2), np.float32), np.zeros((0, a), np.int32), np.zeros((0, a), np.float32))
     acts, rank, pref = jax.vmap(one)(jnp.asarray(references, jnp.float32), jnp.asarray(answers, bool))
     return np.asarray(acts), np.asarray(rank, np.int32), np.asarray(pref, np.float32)
+
+
+class RewardBatch(flax.struct.PyTreeNode):
+    """B frames of preference data, a pytree (host or device arrays).
+
+    features: (B, P, d_e) float16 patch features; actions: (B, A, 2) the action grid (v m/s,
+    omega rad/s); rankings: (B, A) int32 best first; targets: (B, A) float32 lambda x P.
+    """
+
+    features: Any
+    actions: Any
+    rankings: Any
+    targets: Any
+
+    @property
+    def size(self) -> int:
+        return int(self.actions.shape[0])
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -128,13 +147,13 @@ class PreferenceDataset:
             out[sel[order]] = self.features[e][fr[sel][order]]
         return out
 
-    def batch(self, rows) -> dict[str, np.ndarray]:
-        """Host batch for dataset rows: features, actions, rankings, targets."""
+    def batch(self, rows) -> "RewardBatch":
+        """Host batch for dataset rows."""
         rows = np.asarray(rows)
-        return {"features": self.gather_features(rows), "actions": self.actions[rows],
-                "rankings": self.rankings[rows], "targets": self.targets[rows]}
+        return RewardBatch(features=self.gather_features(rows), actions=self.actions[rows],
+                           rankings=self.rankings[rows], targets=self.targets[rows])
 
-    def split_arrays(self, split: str) -> dict[str, np.ndarray]:
+    def split_arrays(self, split: str) -> "RewardBatch":
         """The whole 'train' or 'val' split as host arrays (for the in-graph data path)."""
         rows = self.train_indices if split == "train" else self.val_indices
         return self.batch(rows)
@@ -143,18 +162,6 @@ class PreferenceDataset:
         return {"episodes": len(self.episodes), "frames": len(self), "train_frames": int((~self.is_val).sum()),
                 "val_frames": int(self.is_val.sum()), "val_episodes": [str(self.episodes[i]) for i in self.val_episodes],
                 "skipped_danger_without_corrective": self.skipped_danger, "encoder": self.encoder}
-
-
-def _split_episodes(n: int, fraction: float, seed: int) -> tuple[int, ...]:
-    if not 0.0 <= fraction < 1.0:
-        raise InputError(f"val_fraction: {fraction} is not in [0, 1)")
-    if fraction == 0.0:
-        return ()
-    if n < 2:
-        raise InputError(f"episodes: a {fraction:.0%} validation split by episode needs at least 2 episodes, got {n}")
-    k = min(n - 1, max(1, int(round(fraction * n))))
-    perm = np.random.default_rng(seed).permutation(n)
-    return tuple(sorted(int(i) for i in perm[:k]))
 
 
 def load_preference_dataset(episode_dirs: Sequence, model: RewardModelConfig = RewardModelConfig(),
@@ -214,7 +221,10 @@ def load_preference_dataset(episode_dirs: Sequence, model: RewardModelConfig = R
         refs.append(ref)
         answers.append(ans.answers[frames])
 
-    val_eps = _split_episodes(len(dirs), config.val_fraction, config.seed)
+    val_eps = split_episodes(len(dirs), config.val_fraction, config.seed)
+    if config.val_fraction > 0 and len(dirs) < 2:
+        raise InputError(f"episodes: a {config.val_fraction:.0%} validation split by episode needs at least 2 "
+                         f"episodes, got {len(dirs)}")
     ep_idx = np.concatenate(ep_idx)
     is_val = np.isin(ep_idx, np.asarray(val_eps, np.int32))
     if not (~is_val).any():

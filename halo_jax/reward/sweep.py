@@ -1,6 +1,6 @@
 """Hyperparameter sweeps: K configurations (learning rate x lambda_1 x seed) in ONE program.
 
-`jax.jit(jax.vmap(train))` over stacked keys and hparams, where `train = make_train(config, data)`
+`jax.jit(jax.vmap(train))` over stacked keys and hparams, where `train = make_reward_train(config, data)`
 is the in-graph training run: the dataset is shared (not copied per configuration) and every
 configuration runs the same compiled step. Results: `sweep.csv`, `sweep.md` (final validation
 metrics per configuration, at each run's best epoch) and `sweep_curves.png`.
@@ -19,12 +19,12 @@ import numpy as np
 
 from halo_jax.errors import InputError
 from halo_jax.io import atomic_write_text, save_figure
-from halo_jax.reward.train import TrainConfig, default_hparams, make_train
+from halo_jax.reward.train import RewardTrainConfig, default_reward_hparams, make_reward_train
 
 __all__ = ["sweep_grid", "run_sweep", "write_sweep_report", "load_grid_file"]
 
 
-def sweep_grid(config: TrainConfig, learning_rates, diversity_weights, seeds) -> list[dict]:
+def sweep_grid(config: RewardTrainConfig, learning_rates, diversity_weights, seeds) -> list[dict]:
     """The K = |lr| x |lambda_1| x |seeds| configurations as dicts {learning_rate, diversity_weight, seed}."""
     lrs, divs, seeds = list(learning_rates), list(diversity_weights), list(seeds)
     if not (lrs and divs and seeds):
@@ -50,9 +50,9 @@ def load_grid_file(path) -> dict:
     return {k: list(v) if isinstance(v, (list, tuple)) else [v] for k, v in grid.items()}
 
 
-def stack_runs(config: TrainConfig, runs: list[dict]):
+def stack_runs(config: RewardTrainConfig, runs: list[dict]):
     """(keys (K,), hparams dict of (K,) arrays) for the runs."""
-    base = default_hparams(config)
+    base = default_reward_hparams(config)
     hp = {k: jnp.full((len(runs),), v, jnp.float32) for k, v in base.items()}
     hp["learning_rate"] = jnp.asarray([r["learning_rate"] for r in runs], jnp.float32)
     hp["diversity_weight"] = jnp.asarray([r["diversity_weight"] for r in runs], jnp.float32)
@@ -60,13 +60,13 @@ def stack_runs(config: TrainConfig, runs: list[dict]):
     return keys, hp
 
 
-def run_sweep(config: TrainConfig, data, runs: list[dict], out_dir=None):
+def run_sweep(config: RewardTrainConfig, data, runs: list[dict], out_dir=None):
     """Train all runs in one `jax.jit(jax.vmap(train))`; returns (rows, history, states).
 
     rows: per run, its hyperparameters and validation metrics at its best epoch.
     history: dict metric -> (K, epochs) NumPy array. Writes the report when `out_dir` is given.
     """
-    train = make_train(config, data)
+    train = make_reward_train(config, data)
     keys, hp = stack_runs(config, runs)
     states, history = jax.jit(jax.vmap(train))(keys, hp)
     history = {k: np.asarray(v) for k, v in history.items()}

@@ -1,22 +1,24 @@
 """Reward-model training: one jitted step, two data paths, early stopping, exact resume.
 
-Pieces (all pure functions of arrays and a frozen `TrainConfig`):
+Pieces (all pure functions of arrays and a frozen `RewardTrainConfig`):
 
 * `make_functions(config, n_train, n_val)` -> `TrainFunctions`: `init(key, hparams, sample)`,
-  `step(state, batch, key) -> (state, metrics)`, `eval_sums(params, batch, weights)`,
-  `finish_epoch(state, val_loss)` (early stopping), `permutation(key, epoch)`, `step_key(key, step)`.
-* `make_train(config, data) -> train(key, hparams)`: the in-graph path. The dataset lives on the
-  device, epochs and steps are nested `lax.scan`s, validation and early stopping run in-graph
-  (after `patience` epochs without improvement the updates are masked off), so the whole run is
-  one pure function: `jax.jit(jax.vmap(train))` trains K configurations at once (`sweep.py`).
-* `fit(config, dataset, out_dir, ...)`: the host-driven loop the CLI runs, calling the same `step`
-  jitted once per step. Batches come from the device copy (in-graph data) or are gathered from
-  the memory-mapped features by a background prefetch thread (streamed data). It shards every
-  batch over all local devices (data parallel, `jax.sharding`), writes per-epoch metrics to
-  `metrics.jsonl`, draws `curves.png`, shows a progress bar, and saves orbax checkpoints every
-  `checkpoint_every` steps and at the end; `resume=True` restarts from the newest one and ends
-  with the same parameters as a run that never stopped (every random choice is a function of the
-  run key and the global step or epoch, and the checkpoint holds the whole loop state).
+  `step(state, batch, key) -> (state, metrics)`, `eval_sums(params, hparams, batch, valid)`,
+  `end_epoch(state, train_sums, n_steps, last_lr, val_sums) -> (state, row)` (the epoch's means,
+  validation and early stopping), `permutation(key, epoch)`, `step_key(key, step)`.
+* `make_reward_train(config, data) -> train(key, hparams)`: the in-graph path. The dataset lives
+  on the device, epochs and steps are nested `lax.scan`s over `step`, then `eval_sums` and
+  `end_epoch` (after `patience` epochs without improvement the updates are masked off), so the
+  whole run is one pure function: `jax.jit(jax.vmap(train))` trains K configurations at once
+  (`sweep.py`).
+* `fit_reward(config, dataset, out_dir, ...)`: the host-driven run the CLI uses, calling the same
+  `step`, `eval_sums` and `end_epoch`, jitted. Batches come from the device copy (in-graph data)
+  or are gathered from the memory-mapped features by a background prefetch thread (streamed
+  data). It shards every batch over all local devices (data parallel, `jax.sharding`) and keeps
+  its run directory with `halo_jax.training.run.RunDir` (config.json, metrics.jsonl, curves.png,
+  orbax checkpoints every `checkpoint_every` steps and at the end, the resume rule). A resumed run
+  ends with the same parameters as one that never stopped: every random choice is a function of
+  the run key and the global step or epoch, and the checkpoint holds the whole loop state.
 
 Hyperparameters that sweeps vary (learning rate, weight decay, lambda_1..3) are a dict of float32
 arrays `hparams` carried in the state; everything shaped is static in the config.
@@ -25,12 +27,8 @@ arrays `hparams` carried in the state; everything shaped is static in the config
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import queue
-import threading
 import time
-from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
 import flax.struct
@@ -41,26 +39,25 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from halo_jax.errors import InputError
-from halo_jax.io import atomic_write_text, save_figure, write_jsonl
 from halo_jax.losses import LossWeights, halo_loss
 from halo_jax.metrics import kendall_tau, top1_accuracy
-from halo_jax.microbatch import accumulate, auto_micro_batch, combine_info, merge, num_chunks
 from halo_jax.nn.reward_model import RewardModel, RewardModelConfig, train_bytes_per_frame
-from halo_jax.reward.dataset import DatasetConfig, PreferenceDataset
+from halo_jax.reward.dataset import DatasetConfig, PreferenceDataset, RewardBatch
+from halo_jax.training.microbatch import accumulate, auto_micro_batch, combine_info, merge, num_chunks
+from halo_jax.training.prefetch import prefetched
+from halo_jax.training.run import RunDir, load_checkpoint, progress_bar
 
 __all__ = [
-    "TrainConfig", "TrainState", "TrainFunctions", "default_hparams", "make_functions", "make_train",
-    "lr_schedule", "fit", "load_checkpoint", "batch_size_for", "plot_curves",
+    "RewardTrainConfig", "TrainState", "TrainFunctions", "default_reward_hparams", "make_functions",
+    "make_reward_train", "lr_schedule", "fit_reward", "load_checkpoint", "batch_size_for", "loss_weights",
+    "HPARAM_NAMES",
 ]
 
 HPARAM_NAMES = ("learning_rate", "weight_decay", "diversity_weight", "l2_weight", "focal_weight")
-METRICS_FILE = "metrics.jsonl"
-CURVES_FILE = "curves.png"
-CHECKPOINT_DIR = "checkpoints"
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainConfig:
+class RewardTrainConfig:
     """Everything static about a reward-model training run.
 
     Attributes:
@@ -91,7 +88,7 @@ class TrainConfig:
       micro_batch: frames per gradient chunk (ours: None = on CPU as many frames as fit 128 MiB
         of activations, 4 for the paper's model; the whole batch on a GPU; 0 = the whole batch).
         The step takes the batch's mean gradient over chunks of this many frames in a
-        `lax.scan` (`halo_jax.microbatch`): the same gradient up to float rounding, with one
+        `lax.scan` (`halo_jax.training.microbatch`): the same gradient up to float rounding, with one
         chunk's activations in memory instead of the batch's, which on CPU avoids re-faulting a
         1.8 GB buffer per step (~20% faster at B = 64). Each chunk draws its own dropout masks.
       prefetch: batches the streamed path's host thread keeps ready (ours: 2).
@@ -128,7 +125,7 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
+    def from_dict(cls, d: dict) -> "RewardTrainConfig":
         from halo_jax.nn.reward_model import ActionGridConfig
 
         d = dict(d)
@@ -141,7 +138,7 @@ class TrainConfig:
         return cls(model=model, data=data, loss=loss, **{k: v for k, v in d.items() if k in names})
 
 
-def default_hparams(config: TrainConfig) -> dict[str, jnp.ndarray]:
+def default_reward_hparams(config: RewardTrainConfig) -> dict[str, jnp.ndarray]:
     """The traced hyperparameters at the config's (paper) values: a dict of float32 scalars."""
     return {
         "learning_rate": jnp.float32(config.learning_rate),
@@ -173,7 +170,7 @@ class TrainState(flax.struct.PyTreeNode):
     stopped: jnp.ndarray
 
 
-def lr_schedule(config: TrainConfig, steps_per_epoch: int) -> Callable:
+def lr_schedule(config: RewardTrainConfig, steps_per_epoch: int) -> Callable:
     """Unit learning-rate multiplier per step: linear warm-up, then SGDR (cosine warm restarts).
 
     Built from optax schedules: `join_schedules([linear warm-up, sgdr_schedule(cycles)])`, cycles
@@ -195,7 +192,7 @@ def lr_schedule(config: TrainConfig, steps_per_epoch: int) -> Callable:
     return optax.join_schedules([warmup, restarts], [warm])
 
 
-def batch_size_for(config: TrainConfig, n_train: int, n_devices: int = 1) -> int:
+def batch_size_for(config: RewardTrainConfig, n_train: int, n_devices: int = 1) -> int:
     """Frames per step: config.batch_size, capped at the training set, a multiple of n_devices."""
     b = min(config.batch_size, n_train)
     b -= b % n_devices
@@ -219,24 +216,29 @@ class TrainFunctions(NamedTuple):
     step: Callable
     eval_sums: Callable
     finish_epoch: Callable
+    end_epoch: Callable
     permutation: Callable
     step_key: Callable
+
+
+def loss_weights(base: LossWeights, hp: dict) -> LossWeights:
+    """The loss weights with the (traced) lambdas of `hparams`."""
+    return base.replace(diversity=hp["diversity_weight"], l2=hp["l2_weight"], focal=hp["focal_weight"])
 
 
 def _frame_metrics(rewards, batch, hp, weights: LossWeights):
     """Per-frame loss terms and ranking metrics: dict of (B,) arrays."""
     def one(r, a, rk, t):
-        _, info = halo_loss(r[None], a[None], rk[None], t[None], weights, diversity_weight=hp["diversity_weight"],
-                            l2_weight=hp["l2_weight"], focal_weight=hp["focal_weight"])
+        _, info = halo_loss(r[None], a[None], rk[None], t[None], loss_weights(weights, hp))
         info = dict(info)
         info["rank/top1"] = top1_accuracy(r[None], rk[None])
         info["rank/kendall_tau"] = kendall_tau(r, rk)
         return info
 
-    return jax.vmap(one)(rewards, batch["actions"], batch["rankings"], batch["targets"])
+    return jax.vmap(one)(rewards, batch.actions, batch.rankings, batch.targets)
 
 
-def make_functions(config: TrainConfig, n_train: int, n_val: int, n_devices: int = 1) -> TrainFunctions:
+def make_functions(config: RewardTrainConfig, n_train: int, n_val: int, n_devices: int = 1) -> TrainFunctions:
     """Build the step, evaluation and early-stopping functions for a dataset of this size."""
     model = RewardModel(config.model)
     bsz = batch_size_for(config, n_train, n_devices)
@@ -250,17 +252,16 @@ def make_functions(config: TrainConfig, n_train: int, n_val: int, n_devices: int
     def init(key, hparams, sample):
         """TrainState with fresh parameters; `sample` is a batch (only its shapes matter)."""
         hparams = {k: jnp.asarray(hparams[k], jnp.float32) for k in HPARAM_NAMES}
-        params = model.init(key, sample["features"][:1], sample["actions"][:1])["params"]
+        params = model.init(key, sample.features[:1], sample.actions[:1])["params"]
         return TrainState(step=jnp.int32(0), epoch=jnp.int32(0), params=params, opt_state=tx.init(params),
                           hparams=hparams, best_params=params, best_val=jnp.float32(jnp.inf),
                           best_epoch=jnp.int32(-1), bad_epochs=jnp.int32(0), stopped=jnp.bool_(False))
 
     def loss_fn(params, batch, key, hp):
-        rewards = model.apply({"params": params}, batch["features"], batch["actions"], train=True,
+        rewards = model.apply({"params": params}, batch.features, batch.actions, train=True,
                               rngs={"dropout": key})
-        loss, info = halo_loss(rewards, batch["actions"], batch["rankings"], batch["targets"], weights,
-                               diversity_weight=hp["diversity_weight"], l2_weight=hp["l2_weight"],
-                               focal_weight=hp["focal_weight"])
+        loss, info = halo_loss(rewards, batch.actions, batch.rankings, batch.targets,
+                               loss_weights(weights, hp))
         return loss, (info, rewards)
 
     micro = auto_micro_batch(config.micro_batch, train_bytes_per_frame(config.model, config.data.grid.size))
@@ -270,7 +271,7 @@ def make_functions(config: TrainConfig, n_train: int, n_val: int, n_devices: int
 
         The gradient is the batch mean, accumulated over `config.micro_batch`-frame chunks."""
         hp = state.hparams
-        k = num_chunks(batch["actions"].shape[0], micro, n_devices)
+        k = num_chunks(batch.actions.shape[0], micro, n_devices)
 
         def chunk_loss(params, chunk, j, key, hp):
             return loss_fn(params, chunk, key if k == 1 else jax.random.fold_in(key, j), hp)
@@ -285,15 +286,15 @@ def make_functions(config: TrainConfig, n_train: int, n_val: int, n_devices: int
         new = state.replace(step=state.step + 1, params=params, opt_state=opt_state)
         new = jax.tree.map(lambda n, o: jnp.where(state.stopped, o, n), new, state)
         metrics = dict(info)
-        metrics["rank/top1"] = top1_accuracy(rewards, batch["rankings"])
-        metrics["rank/kendall_tau"] = jnp.mean(kendall_tau(rewards, batch["rankings"]))
+        metrics["rank/top1"] = top1_accuracy(rewards, batch.rankings)
+        metrics["rank/kendall_tau"] = jnp.mean(kendall_tau(rewards, batch.rankings))
         metrics["optim/grad_norm"] = optax.tree.norm(grads)
         metrics["optim/lr"] = lr
         return new, metrics
 
     def eval_sums(params, hparams, batch, valid):
         """Sums over the valid frames of a validation chunk: dict of scalars, plus 'count'."""
-        rewards = model.apply({"params": params}, batch["features"], batch["actions"], train=False)
+        rewards = model.apply({"params": params}, batch.features, batch.actions, train=False)
         per = _frame_metrics(rewards, batch, hparams, weights)
         valid = valid.astype(jnp.float32)
         out = {k: jnp.sum(v * valid) for k, v in per.items()}
@@ -312,6 +313,23 @@ def make_functions(config: TrainConfig, n_train: int, n_val: int, n_devices: int
             best_epoch=jnp.where(improved, state.epoch, state.best_epoch), bad_epochs=bad,
             stopped=state.stopped | (bad >= config.patience_epochs))
 
+    def end_epoch(state: TrainState, train_sums: dict, n_steps, last_lr, val_sums: dict | None):
+        """The end of an epoch: its logged row (train means over its `n_steps` steps, validation
+        from `eval_sums` summed over the chunks, or None without a validation split) and the
+        early-stopping update, which monitors the validation loss (the training loss without
+        validation). -> (state, row of scalars)."""
+        row = {f"train/{k}": v / n_steps for k, v in train_sums.items() if k != "optim/lr"}
+        row["optim/lr"] = last_lr
+        if val_sums is not None:
+            row.update(_summarise(val_sums))
+            monitor = row["val/loss/total"]
+        else:
+            monitor = row["train/loss/total"]
+        row["stopped"] = state.stopped
+        state = finish_epoch(state, monitor)
+        row["best_val"] = state.best_val
+        return state, row
+
     def permutation(key, epoch):
         return jax.random.permutation(jax.random.fold_in(key, epoch), n_train)
 
@@ -323,7 +341,7 @@ def make_functions(config: TrainConfig, n_train: int, n_val: int, n_devices: int
         return jax.random.wrap_key_data(jax.random.bits(k, (4,), jnp.uint32), impl=config.dropout_rng)
 
     return TrainFunctions(model, bsz, spe, ebs, n_chunks, schedule, init, micro, step, eval_sums, finish_epoch,
-                          permutation, step_key)
+                          end_epoch, permutation, step_key)
 
 
 def run_keys(key):
@@ -332,10 +350,10 @@ def run_keys(key):
     return k_init, k_perm, k_drop
 
 
-def _as_split_arrays(data) -> tuple[dict, dict]:
+def _as_split_arrays(data) -> tuple[RewardBatch, RewardBatch]:
     if isinstance(data, PreferenceDataset):
         return data.split_arrays("train"), data.split_arrays("val")
-    return data["train"], data["val"]
+    return tuple(d if isinstance(d, RewardBatch) else RewardBatch(**d) for d in (data["train"], data["val"]))
 
 
 def _summarise(sums):
@@ -343,28 +361,28 @@ def _summarise(sums):
     return {f"val/{k}": v / count for k, v in sums.items() if k != "count"}
 
 
-def make_train(config: TrainConfig, data) -> Callable:
+def make_reward_train(config: RewardTrainConfig, data) -> Callable:
     """The in-graph path: `train(key, hparams) -> (state, history)`, pure and vmappable.
 
     Args:
       config: the static config.
-      data: a `PreferenceDataset` or {"train": arrays, "val": arrays} (features (N,256,384),
-        actions (N,A,2), rankings (N,A), targets (N,A)); copied to the device once.
+      data: a `PreferenceDataset` or {"train": RewardBatch, "val": RewardBatch} (or the same
+        fields as dicts); copied to the device once.
     Returns:
-      train(key, hparams): key a typed PRNG key, hparams the dict of `default_hparams` (arrays).
+      train(key, hparams): key a typed PRNG key, hparams the dict of `default_reward_hparams` (arrays).
       It returns the final `TrainState` (use `best_params`) and a history dict of (epochs,) arrays
       per metric (train means over the epoch's steps, validation, 'optim/lr', 'stopped').
     """
     train_np, val_np = _as_split_arrays(data)
     train_d = jax.tree.map(jnp.asarray, train_np)
     val_d = jax.tree.map(jnp.asarray, val_np)
-    n_train = int(train_np["actions"].shape[0])
-    n_val = int(val_np["actions"].shape[0])
+    n_train = int(train_np.actions.shape[0])
+    n_val = int(val_np.actions.shape[0])
     fns = make_functions(config, n_train, n_val)
     bsz, spe = fns.batch_size, fns.steps_per_epoch
     ebs, n_chunks = fns.eval_batch_size, fns.n_eval_chunks
 
-    def evaluate(params, hparams):
+    def val_sums(params, hparams):
         if n_chunks == 0:
             return None
 
@@ -378,7 +396,7 @@ def make_train(config: TrainConfig, data) -> Callable:
         zero = jax.tree.map(jnp.zeros_like, jax.eval_shape(
             lambda: fns.eval_sums(params, hparams, jax.tree.map(lambda x: x[:ebs], val_d), jnp.ones(ebs, bool))))
         sums, _ = jax.lax.scan(chunk, zero, jnp.arange(n_chunks))
-        return _summarise(sums)
+        return sums
 
     def train(key, hparams):
         k_init, k_perm, k_drop = run_keys(key)
@@ -392,19 +410,9 @@ def make_train(config: TrainConfig, data) -> Callable:
                 batch = jax.tree.map(lambda x: x[rows], train_d)
                 return fns.step(state, batch, fns.step_key(k_drop, state.step))
 
-            was_stopped = state.stopped
             state, ms = jax.lax.scan(step_body, state, jnp.arange(spe))
-            out = {f"train/{k}": jnp.mean(v) for k, v in ms.items() if k != "optim/lr"}
-            out["optim/lr"] = ms["optim/lr"][-1]
-            val = evaluate(state.params, state.hparams)
-            if val is not None:
-                out.update(val)
-                monitor = val["val/loss/total"]
-            else:
-                monitor = out["train/loss/total"]
-            state = fns.finish_epoch(state, monitor)
-            out["stopped"] = was_stopped
-            return state, out
+            sums = jax.tree.map(lambda v: jnp.sum(v, axis=0), ms)
+            return fns.end_epoch(state, sums, spe, ms["optim/lr"][-1], val_sums(state.params, state.hparams))
 
         return jax.lax.scan(epoch_body, state, jnp.arange(config.epochs))
 
@@ -413,302 +421,141 @@ def make_train(config: TrainConfig, data) -> Callable:
 
 
 # ----------------------------------------------------------------------------------------------
-# Host-driven loop: checkpoints, streamed data, sharding, logging
+# Host-driven run: checkpoints, streamed data, sharding, logging
 # ----------------------------------------------------------------------------------------------
-
-class Prefetcher:
-    """Background host thread mapping `fn` over `items` into a bounded queue (order preserved)."""
-
-    _END = object()
-
-    def __init__(self, fn: Callable, items, depth: int = 2):
-        self._q: queue.Queue = queue.Queue(maxsize=max(1, depth))
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, args=(fn, list(items)), daemon=True)
-        self._thread.start()
-
-    def _run(self, fn, items):
-        try:
-            for it in items:
-                if self._stop.is_set():
-                    return
-                self._q.put(fn(it))
-        except BaseException as err:  # surfaced in the consumer
-            self._q.put(err)
-            return
-        self._q.put(self._END)
-
-    def __iter__(self):
-        while True:
-            item = self._q.get()
-            if item is self._END:
-                return
-            if isinstance(item, BaseException):
-                raise item
-            yield item
-
-    def close(self):
-        self._stop.set()
-        while self._thread.is_alive():
-            try:
-                self._q.get_nowait()
-            except queue.Empty:
-                self._thread.join(timeout=0.05)
-
-
-def _mesh():
-    return Mesh(np.asarray(jax.devices()), ("data",))
-
 
 def _history_row(epoch, step, out) -> dict:
     row = {"epoch": int(epoch), "step": int(step)}
     for k, v in out.items():
-        row[k] = float(v) if np.ndim(v) == 0 and not isinstance(v, (bool, np.bool_)) else v
+        v = np.asarray(v)
+        row[k] = bool(v) if v.dtype == bool else float(v)
     return row
 
 
-def plot_curves(history: list[dict], path) -> None:
-    """PNG of the training curves (the paper's training figure): losses, ranking metrics, lr."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    if not history:
-        return
-    ep = [h["epoch"] for h in history]
-    panels = [
-        ("Plackett-Luce NLL", ["train/loss/pl", "val/loss/pl"]),
-        ("total loss", ["train/loss/total", "val/loss/total"]),
-        ("auxiliary losses", ["train/loss/div", "train/loss/l2", "train/loss/focal", "val/loss/div",
-                              "val/loss/l2", "val/loss/focal"]),
-        ("ranking", ["train/rank/top1", "val/rank/top1", "train/rank/kendall_tau", "val/rank/kendall_tau"]),
-        ("learning rate", ["optim/lr"]),
-        ("grad norm", ["train/optim/grad_norm"]),
-    ]
-    fig, axes = plt.subplots(2, 3, figsize=(13, 7))
-    for ax, (title, keys) in zip(axes.ravel(), panels):
-        for k in keys:
-            ys = [h.get(k) for h in history]
-            if any(y is not None for y in ys):
-                ax.plot(ep, [np.nan if y is None else y for y in ys], label=k, ls="--" if k.startswith("val") else "-")
-        ax.set_title(title)
-        ax.set_xlabel("epoch")
-        ax.legend(fontsize=7)
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
-    save_figure(fig, path, dpi=90)
+def _data_path(dataset: PreferenceDataset, data_path: str, limit_bytes: int) -> str:
+    if data_path == "auto":
+        nbytes = len(dataset) * int(np.prod(dataset.features[0].shape[1:])) * dataset.features[0].dtype.itemsize
+        data_path = "in_graph" if nbytes <= limit_bytes else "streamed"
+    if data_path not in ("in_graph", "streamed"):
+        raise InputError(f"data_path: {data_path!r} is not 'auto', 'in_graph' or 'streamed'")
+    return data_path
 
 
-def _checkpoint_manager(out_dir: Path, config: TrainConfig):
-    import orbax.checkpoint as ocp
-
-    return ocp.CheckpointManager(
-        (out_dir / CHECKPOINT_DIR).absolute(),
-        options=ocp.CheckpointManagerOptions(max_to_keep=config.keep_checkpoints, enable_async_checkpointing=False,
-                                             create=True))
-
-
-def load_checkpoint(path, step: int | None = None):
-    """Restore (state pytree of NumPy arrays, meta dict) from a run directory or its checkpoints/.
-
-    Needs no template: the state comes back as nested dicts. meta holds the TrainConfig dict,
-    the history and the loop position.
-    """
-    import orbax.checkpoint as ocp
-
-    path = Path(path)
-    root = path / CHECKPOINT_DIR if (path / CHECKPOINT_DIR).is_dir() else path
-    if not root.is_dir():
-        raise InputError(f"{path}: not a training run or checkpoint directory")
-    mgr = ocp.CheckpointManager(root.absolute(), options=ocp.CheckpointManagerOptions(create=False))
-    step = mgr.latest_step() if step is None else step
-    if step is None:
-        raise InputError(f"{root}: holds no finished checkpoint")
-    try:
-        restored = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore()))
-    except Exception as err:  # orbax raises several types for unreadable data
-        raise InputError(f"{root / str(step)}: unreadable checkpoint ({type(err).__name__}: {err})") from None
-    return restored["state"], restored["meta"]
+def _batch_sources(dataset: PreferenceDataset, data_path: str, repl, shard, prefetch: int):
+    """(train_batches(index lists), val_batches(index lists)): generators of device batches, the
+    indices counting rows of the train / validation split."""
+    train_rows, val_rows = dataset.train_indices, dataset.val_indices
+    if data_path == "in_graph":
+        dev = {part: jax.device_put(dataset.split_arrays(part), repl) for part, n in
+               (("train", len(train_rows)), ("val", len(val_rows))) if n}
+        take = {s: jax.jit(lambda arrs, idx: jax.tree.map(lambda x: x[idx], arrs), out_shardings=s)
+                for s in (shard, repl)}
+        return (lambda idx_lists: (take[shard](dev["train"], jnp.asarray(i)) for i in idx_lists),
+                lambda idx_lists: (take[repl](dev["val"], jnp.asarray(i)) for i in idx_lists))
+    return (lambda idx_lists: prefetched(lambda i: jax.device_put(dataset.batch(train_rows[i]), shard), idx_lists,
+                                         prefetch),
+            lambda idx_lists: prefetched(lambda i: jax.device_put(dataset.batch(val_rows[i]), repl), idx_lists,
+                                         prefetch))
 
 
-def fit(config: TrainConfig, dataset: PreferenceDataset, out_dir, *, key=None, hparams=None, resume: bool = False,
-        data_path: str = "auto", progress: bool = True, on_step: Callable[[int], None] | None = None,
-        in_graph_limit_bytes: int = 2 << 30) -> dict:
-    """Train with checkpoints, metrics and plots in `out_dir`; returns {"state", "history", "data_path"}.
+def fit_reward(config: RewardTrainConfig, dataset: PreferenceDataset, out_dir, *, key=None, hparams=None,
+               data_path: str = "auto", progress: bool = True, on_step: Callable[[int], bool | None] | None = None,
+               in_graph_limit_bytes: int = 2 << 30) -> dict:
+    """Train with checkpoints, metrics and plots in `out_dir`; returns {"state", "history", "data_path",
+    "functions", "stopped_by_hook"}.
 
     Args:
       config: the static config; dataset: from `load_preference_dataset`.
-      out_dir: run directory: metrics.jsonl, curves.png, config.json, checkpoints/.
-      key: run key (default `jax.random.key(config.data.seed)`); hparams: default_hparams(config).
-      resume: continue from the newest checkpoint in out_dir (exactly where it stopped).
+      out_dir: run directory (`halo_jax.training.run`): a directory holding a checkpoint of the
+        same configuration is resumed from it; of another configuration, refused (InputError).
+      key: run key (default `jax.random.key(config.data.seed)`); hparams: default_reward_hparams(config).
       data_path: 'in_graph' (features copied to the device once), 'streamed' (gathered from the
         memory maps by a prefetch thread) or 'auto' (in-graph below `in_graph_limit_bytes`).
-      on_step: called with the global step after each step (tests use it to slow a run down).
+      on_step: the interruption hook (`halo_jax.training`): called with the global step after
+        each step; returning True checkpoints and stops.
     """
-    import orbax.checkpoint as ocp
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from halo_jax.viz.curves import plot_reward_curves
 
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     key = jax.random.key(config.data.seed) if key is None else key
-    hparams = default_hparams(config) if hparams is None else hparams
+    hparams = default_reward_hparams(config) if hparams is None else hparams
     n_dev = jax.device_count()
-    mesh = _mesh()
+    mesh = Mesh(np.asarray(jax.devices()), ("data",))
     repl, shard = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
-    train_rows, val_rows = dataset.train_indices, dataset.val_indices
-    n_train, n_val = len(train_rows), len(val_rows)
+    n_train, n_val = len(dataset.train_indices), len(dataset.val_indices)
     fns = make_functions(config, n_train, n_val, n_dev)
     bsz, spe, ebs = fns.batch_size, fns.steps_per_epoch, fns.eval_batch_size
     total_steps = config.epochs * spe
-    if data_path == "auto":
-        nbytes = len(dataset) * int(np.prod(dataset.features[0].shape[1:])) * dataset.features[0].dtype.itemsize
-        data_path = "in_graph" if nbytes <= in_graph_limit_bytes else "streamed"
-    if data_path not in ("in_graph", "streamed"):
-        raise InputError(f"data_path: {data_path!r} is not 'auto', 'in_graph' or 'streamed'")
+    data_path = _data_path(dataset, data_path, in_graph_limit_bytes)
+    run = RunDir(out_dir, {"config": config.to_dict(), "hparams": {k: float(v) for k, v in hparams.items()},
+                           "dataset": dataset.summary(), "batch_size": bsz, "steps_per_epoch": spe},
+                 keep=config.keep_checkpoints)
 
     k_init, k_perm, k_drop = run_keys(key)
-    sample = jax.tree.map(jnp.asarray, dataset.batch(train_rows[:1]))
-    init_state = jax.jit(fns.init)(k_init, hparams, sample)
+    sample = jax.tree.map(jnp.asarray, dataset.batch(dataset.train_indices[:1]))
+    state = jax.jit(fns.init)(k_init, hparams, sample)
     step_fn = jax.jit(fns.step, donate_argnums=0, out_shardings=(repl, repl))
     eval_fn = jax.jit(fns.eval_sums, out_shardings=repl)
-    finish_fn = jax.jit(fns.finish_epoch)
+    end_fn = jax.jit(fns.end_epoch, static_argnums=2)
     perm_fn = jax.jit(fns.permutation)
     key_fn = jax.jit(fns.step_key)
-
-    # The dataset's rows as addressed by the permutation (permutation index -> dataset row).
-    if data_path == "in_graph":
-        dev_train = jax.device_put(dataset.split_arrays("train"), repl)
-        dev_val = jax.device_put(dataset.split_arrays("val"), repl) if n_val else None
-        take = jax.jit(lambda arrs, idx: jax.tree.map(lambda x: x[idx], arrs), out_shardings=shard)
-        take_val = jax.jit(lambda arrs, idx: jax.tree.map(lambda x: x[idx], arrs), out_shardings=repl)
-
-        def train_batches(idx_lists):
-            for idx in idx_lists:
-                yield take(dev_train, jnp.asarray(idx))
-
-        def val_batches(idx_lists):
-            for idx in idx_lists:
-                yield take_val(dev_val, jnp.asarray(idx))
-    else:
-        def _put(b):
-            return jax.device_put(b, shard)
-
-        def train_batches(idx_lists):
-            pf = Prefetcher(lambda idx: _put(dataset.batch(train_rows[idx])), idx_lists, config.prefetch)
-            try:
-                yield from pf
-            finally:
-                pf.close()
-
-        def val_batches(idx_lists):
-            pf = Prefetcher(lambda idx: jax.device_put(dataset.batch(val_rows[idx]), repl), idx_lists,
-                            config.prefetch)
-            try:
-                yield from pf
-            finally:
-                pf.close()
-
+    train_batches, val_batches = _batch_sources(dataset, data_path, repl, shard, config.prefetch)
     # Validation chunks: fixed, padded with the last row, padding masked by `valid`.
-    val_chunks = []
-    for c in range(fns.n_eval_chunks):
-        rows = c * ebs + np.arange(ebs)
-        val_chunks.append((np.minimum(rows, n_val - 1), rows < n_val))
+    val_chunks = [(np.minimum(c * ebs + np.arange(ebs), n_val - 1), c * ebs + np.arange(ebs) < n_val)
+                  for c in range(fns.n_eval_chunks)]
 
-    meta_base = {"config": config.to_dict(), "hparams": {k: float(v) for k, v in hparams.items()},
-                 "dataset": dataset.summary(), "batch_size": bsz, "steps_per_epoch": spe}
-    atomic_write_text(out_dir / "config.json", json.dumps(meta_base, indent=2, default=str) + "\n")
-
-    mgr = _checkpoint_manager(out_dir, config)
-    history: list[dict] = []
-    state = init_state
-    acc = None  # running sums of the current epoch's step metrics
-    acc_steps = 0
-    if resume and mgr.latest_step() is not None:
-        target = {"state": jax.tree.map(ocp.utils.to_shape_dtype_struct, init_state),
-                  "acc": jax.tree.map(ocp.utils.to_shape_dtype_struct, _zero_acc(fns, init_state, sample, k_drop))}
-        restored = mgr.restore(mgr.latest_step(), args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(target["state"]), meta=ocp.args.JsonRestore(),
-            acc=ocp.args.StandardRestore(target["acc"])))
-        state = jax.device_put(restored["state"], repl)
-        acc = restored["acc"]
-        meta = restored["meta"]
-        history = list(meta["history"])
-        acc_steps = int(meta["acc_steps"])
-        if meta["config"] != json.loads(json.dumps(config.to_dict())):
-            raise InputError(f"{out_dir}: --resume with a different configuration than the checkpoint's")
-    else:
-        state = jax.device_put(state, repl)
-    write_jsonl(out_dir / METRICS_FILE, history)
+    # The epoch's running sums of the step metrics are loop state too: checkpointed with it.
+    zero_acc = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype),
+                            jax.eval_shape(fns.step, state, sample, fns.step_key(k_drop, 0))[1])
+    acc, acc_steps, history = zero_acc, 0, []
+    restored = run.restore({"state": state, "acc": zero_acc})
+    if restored is not None:
+        items, meta = restored
+        state, acc = items["state"], items["acc"]
+        history, acc_steps = list(meta["history"]), int(meta["acc_steps"])
+    state = jax.device_put(state, repl)
+    run.start()
+    run.write_metrics(history)
 
     def save(step_i: int):
-        meta = dict(meta_base, history=history, acc_steps=acc_steps, step=step_i)
-        mgr.save(step_i, args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta),
-                                                 acc=ocp.args.StandardSave(acc if acc is not None else
-                                                                           _zero_acc(fns, state, sample, k_drop))),
-                 force=True)
-        mgr.wait_until_finished()
+        run.save(step_i, {"state": state, "acc": acc}, {"history": history, "acc_steps": acc_steps, "step": step_i,
+                                                        "config": config.to_dict()})
 
-    start = int(state.step)
-    columns = [TextColumn("[bold]train-reward"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
-               TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn()]
-    t_start, steps_done = time.perf_counter(), 0
-    with Progress(*columns, disable=not progress, transient=False) as bar:
-        task = bar.add_task("train", total=total_steps, completed=start, rate="", info="")
-        stopped = bool(state.stopped)
+    start, t_start, hooked = int(state.step), time.perf_counter(), False
+    stopped = bool(state.stopped)
+    with progress_bar("train-reward", total_steps, start, "steps", progress) as update:
         epoch = start // spe
-        while epoch < config.epochs and not stopped:
-            offset = int(state.step) - epoch * spe
+        while epoch < config.epochs and not (stopped or hooked):
             perm = np.asarray(perm_fn(k_perm, epoch))
-            idx_lists = [perm[i * bsz:(i + 1) * bsz] for i in range(offset, spe)]
-            for batch in train_batches(idx_lists):
+            offset = int(state.step) - epoch * spe
+            for batch in train_batches([perm[i * bsz:(i + 1) * bsz] for i in range(offset, spe)]):
                 step_i = int(state.step)
                 state, m = step_fn(state, batch, key_fn(k_drop, step_i))
-                acc = m if acc is None else jax.tree.map(jnp.add, acc, m)
+                acc = jax.tree.map(jnp.add, acc, m)
                 acc_steps += 1
-                steps_done += 1
                 done = step_i + 1
-                if on_step is not None:
-                    on_step(done)
-                rate = steps_done / max(time.perf_counter() - t_start, 1e-9)
-                bar.update(task, completed=done, rate=f"{rate:.2f} steps/s")
-                if done % spe == 0:  # epoch end: validate, early stopping, log
-                    out = {f"train/{k}": float(v) / acc_steps for k, v in acc.items() if k != "optim/lr"}
-                    out["optim/lr"] = float(m["optim/lr"])
-                    if n_val:
-                        sums = None
-                        for (idx, valid), vb in zip(val_chunks, val_batches([c[0] for c in val_chunks])):
-                            s = eval_fn(state.params, state.hparams, vb, jnp.asarray(valid))
-                            sums = s if sums is None else jax.tree.map(jnp.add, sums, s)
-                        val = {k: float(v) for k, v in _summarise(sums).items()}
-                        out.update(val)
-                        monitor = val["val/loss/total"]
-                    else:
-                        monitor = out["train/loss/total"]
-                    out["stopped"] = False
-                    state = finish_fn(state, jnp.float32(monitor))
-                    out["best_val"] = float(state.best_val)
-                    out["time_s"] = time.perf_counter() - t_start
+                hooked = bool(on_step(done)) if on_step is not None else False
+                update(done)
+                if done % spe == 0:
+                    sums = None
+                    for (_, valid), vb in zip(val_chunks, val_batches([c[0] for c in val_chunks])):
+                        s = eval_fn(state.params, state.hparams, vb, jnp.asarray(valid))
+                        sums = s if sums is None else jax.tree.map(jnp.add, sums, s)
+                    state, out = end_fn(state, acc, acc_steps, m["optim/lr"], sums)
+                    out = dict(out, time_s=time.perf_counter() - t_start)
                     history.append(_history_row(epoch, done, out))
-                    write_jsonl(out_dir / METRICS_FILE, history)
+                    run.write_metrics(history)
                     if (epoch + 1) % config.plot_every == 0:
-                        plot_curves(history, out_dir / CURVES_FILE)
-                    acc, acc_steps = None, 0
+                        plot_reward_curves(history, run.curves_path)
+                    acc, acc_steps = zero_acc, 0
                     stopped = bool(state.stopped)
-                    bar.update(task, info=f"epoch {epoch + 1} val {monitor:.4f}")
-                if done % config.checkpoint_every == 0 or done == total_steps or (stopped and done % spe == 0):
+                    update(done, f"epoch {epoch + 1} val {float(out['val/loss/total' if n_val else 'train/loss/total']):.4f}")
+                if done % config.checkpoint_every == 0 or done == total_steps or stopped or hooked:
                     save(done)
-                if stopped:
+                if stopped or hooked:
                     break
             epoch += 1
-    if mgr.latest_step() != int(state.step):
+    if run.latest_step() != int(state.step):
         save(int(state.step))
-    plot_curves(history, out_dir / CURVES_FILE)
-    mgr.close()
-    return {"state": state, "history": history, "data_path": data_path, "functions": fns}
-
-
-def _zero_acc(fns: TrainFunctions, state, sample, k_drop):
-    """Zeros shaped like the step metrics (the epoch accumulator's checkpoint template)."""
-    shapes = jax.eval_shape(fns.step, state, sample, fns.step_key(k_drop, 0))[1]
-    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    plot_reward_curves(history, run.curves_path)
+    run.close()
+    return {"state": state, "history": history, "data_path": data_path, "functions": fns, "stopped_by_hook": hooked}

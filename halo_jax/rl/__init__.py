@@ -9,7 +9,7 @@ from halo_jax._lazy import lazy_exports
 
 _EXPORTS = {
     "TransitionConfig": "halo_jax.rl.transitions",
-    "RewardConfig": "halo_jax.rl.transitions",
+    "RewardConfig": "halo_jax.rl.rewards",
     "Transitions": "halo_jax.rl.transitions",
     "OfflineData": "halo_jax.rl.transitions",
     "build_offline_data": "halo_jax.rl.transitions",
@@ -23,8 +23,9 @@ _EXPORTS = {
     "init_td3bc": "halo_jax.rl.td3bc",
     "td3bc_update": "halo_jax.rl.td3bc",
     "Networks": "halo_jax.rl.common",
-    "TrainConfig": "halo_jax.rl.train",
-    "fit": "halo_jax.rl.train",
+    "PolicyTrainConfig": "halo_jax.rl.train",
+    "make_policy_train": "halo_jax.rl.train",
+    "fit_policy": "halo_jax.rl.train",
 }
 
 __getattr__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -7,20 +7,22 @@ from pathlib import Path
 
 def train_policy_run(episodes, out_dir, config, *, reward: str = "halo", reward_bundle=None, robot: str = "jackal",
                      grid_augmentation: bool = False, network=None, algo_config=None, progress: bool = True,
-                     stop_after: int | None = None) -> dict:
+                     on_step=None) -> dict:
     """Load + relabel episodes, train `config.seeds` agents, export one policy bundle per seed.
 
     network: a `NetworkConfig` (default: the paper's networks; with a reward bundle, its trunk
     and camera, so Q reads features the way the reward model does).
-    Returns fit's dict plus "summary" (last validation metrics per seed, bundle paths).
+    on_step: the interruption hook (`halo_jax.training`).
+    Returns fit_policy's dict plus "summary" (last validation metrics per seed, bundle paths).
     """
     import dataclasses
 
     from halo_jax.errors import InputError
     from halo_jax.nn.policy import NetworkConfig
     from halo_jax.rl.common import Networks
-    from halo_jax.rl.train import fit
-    from halo_jax.rl.transitions import RewardConfig, TransitionConfig, load_offline_data
+    from halo_jax.rl.train import fit_policy
+    from halo_jax.rl.rewards import RewardConfig
+    from halo_jax.rl.transitions import TransitionConfig, load_offline_data
 
     for e in episodes:
         if not Path(e).is_dir():
@@ -37,8 +39,8 @@ def train_policy_run(episodes, out_dir, config, *, reward: str = "halo", reward_
             network = dataclasses.replace(network, trunk=b["model"])
             camera = b["camera"]
     data = load_offline_data(episodes, tconfig, rconfig, reward_bundle=reward_bundle)
-    out = fit(data, out_dir, config, Networks(network, camera), algo_config,
-              transition_meta=json_safe(dataclasses.asdict(tconfig)), progress=progress, stop_after=stop_after)
+    out = fit_policy(data, out_dir, config, Networks(network, camera), algo_config,
+              transition_meta=json_safe(dataclasses.asdict(tconfig)), progress=progress, on_step=on_step)
     last = {}
     for h in out["history"]:
         if "val/action_error" in h:

@@ -31,17 +31,21 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from halo_jax.microbatch import accumulate, combine_info, merge
+from halo_jax.training.microbatch import accumulate, combine_info, merge
 from halo_jax.nn.policy import action_masks, gaussian_log_prob, init_twin, twin_q
-from halo_jax.rl.common import Networks, batch_actions, critic_chunks, dummy_batch, soft_update
+from halo_jax.rl.common import ADAM, Batch, Networks, adam_step, batch_actions, critic_chunks, dummy_batch
 
 __all__ = ["IQLConfig", "IQLAgent", "expectile_loss", "value_loss", "critic_loss", "actor_loss",
-           "init_iql", "iql_update", "iql_update_k"]
+           "init_iql", "iql_update", "iql_update_k", "IQL_HPARAMS"]
 
 
 @dataclasses.dataclass(frozen=True)
 class IQLConfig:
     """IQL hyperparameters (CORL's defaults for every field unless noted).
+
+    The fields named in `IQL_HPARAMS` are the defaults of the agent's traced hyperparameters
+    (`hparams()`; a sweep passes other values to `init_iql` without recompiling); the others
+    are static.
 
     Attributes:
       expectile: tau of the expectile regression of V (CORL/IQL: 0.7).
@@ -56,7 +60,7 @@ class IQLConfig:
       micro_batch: frames per chunk of the critics' gradient (ours: None = on CPU as many as fit
         128 MiB of the critics' activations, 4 for the paper's networks; the whole batch on a
         GPU; 0 = the whole batch). The Q loss and V's target are per-frame, so the
-        chunked update equals the whole-batch one up to float rounding (`halo_jax.microbatch`).
+        chunked update equals the whole-batch one up to float rounding (`halo_jax.training.microbatch`).
     """
 
     expectile: float = 0.7
@@ -71,15 +75,18 @@ class IQLConfig:
     num_critics: int = 2
     micro_batch: int | None = None
 
-    def optimizers(self):
-        """(actor, value, critic) optax transformations; the actor's learning rate follows
-        CORL's CosineAnnealingLR(T_max = max_steps)."""
-        actor = optax.adam(optax.cosine_decay_schedule(self.actor_lr, self.max_steps))
-        return actor, optax.adam(self.value_lr), optax.adam(self.critic_lr)
+    def hparams(self) -> dict:
+        """The hyperparameters a sweep may vary, as float32 scalars: the agent carries them as
+        traced leaves (`IQLAgent.hparams`), so `make_policy_train`'s `train` vmaps over them."""
+        return {k: jnp.float32(getattr(self, k)) for k in IQL_HPARAMS}
+
+
+IQL_HPARAMS = ("expectile", "beta", "discount", "tau", "actor_lr", "value_lr", "critic_lr")
 
 
 class IQLAgent(struct.PyTreeNode):
-    """All IQL state as one pytree: parameters, target critics, optimiser states, update count."""
+    """All IQL state as one pytree: parameters, target critics, Adam states, update count and the
+    traced hyperparameters (`IQLConfig.hparams`; the config's other fields are static)."""
 
     actor: Any
     value: Any
@@ -89,6 +96,7 @@ class IQLAgent(struct.PyTreeNode):
     value_opt: Any
     critic_opt: Any
     step: jnp.ndarray
+    hparams: dict
     config: IQLConfig = struct.field(pytree_node=False, default=IQLConfig())
     nets: Networks = struct.field(pytree_node=False, default=Networks())
 
@@ -99,88 +107,88 @@ def expectile_loss(diff, expectile: float):
     return weight * diff * diff
 
 
-def value_loss(value_params, nets: Networks, batch: dict, target_q, expectile: float):
+def value_loss(value_params, nets: Networks, batch: Batch, target_q, expectile: float):
     """V's expectile regression on min_i Q_target_i(s, a): -> (loss, (info, advantage (B,)))."""
-    v = nets.value.apply(value_params, batch["features"], batch["goal"])
+    v = nets.value.apply(value_params, batch.features, batch.goal)
     adv = target_q - v
     loss = jnp.mean(expectile_loss(adv, expectile))
     info = {"value/loss": loss, "value/v_mean": jnp.mean(v), "value/v_min": jnp.min(v), "value/v_max": jnp.max(v)}
     return loss, (info, adv)
 
 
-def critic_loss(critic_params, nets: Networks, batch: dict, next_v, discount: float, masks=None):
+def critic_loss(critic_params, nets: Networks, batch: Batch, next_v, discount: float, masks=None):
     """Twin Q regression on r + gamma (1 - done) V(s'), averaged over critics (and grid actions)."""
     actions, rewards, _ = batch_actions(batch)
-    targets = rewards + discount * (1.0 - batch["done"])[:, None] * next_v[:, None]  # (B, A)
-    qs = twin_q(nets.q, critic_params, batch["features"], batch["goal"], actions, masks)  # (n, B, A)
+    targets = rewards + discount * (1.0 - batch.done)[:, None] * next_v[:, None]  # (B, A)
+    qs = twin_q(nets.q, critic_params, batch.features, batch.goal, actions, masks)  # (n, B, A)
     loss = jnp.mean((qs - jax.lax.stop_gradient(targets)[None]) ** 2)
     info = {"critic/loss": loss, "critic/q_mean": jnp.mean(qs), "critic/q_min": jnp.min(qs),
             "critic/q_max": jnp.max(qs), "critic/target_mean": jnp.mean(targets)}
     return loss, info
 
 
-def actor_loss(actor_params, nets: Networks, batch: dict, adv, beta: float, exp_adv_max: float):
+def actor_loss(actor_params, nets: Networks, batch: Batch, adv, beta: float, exp_adv_max: float):
     """Advantage-weighted regression: E[min(exp(beta A), max) * -log pi(a | s)] -> (loss, info)."""
     exp_adv = jnp.minimum(jnp.exp(beta * jax.lax.stop_gradient(adv)), exp_adv_max)
-    mean, log_std = nets.policy.apply(actor_params, batch["features"], batch["goal"])
-    nll = -gaussian_log_prob(mean, log_std, batch["action"])
+    mean, log_std = nets.policy.apply(actor_params, batch.features, batch.goal)
+    nll = -gaussian_log_prob(mean, log_std, batch.action)
     loss = jnp.mean(exp_adv * nll)
     info = {"actor/loss": loss, "actor/adv_mean": jnp.mean(adv), "actor/adv_std": jnp.std(adv),
             "actor/exp_adv_mean": jnp.mean(exp_adv), "actor/nll": jnp.mean(nll),
-            "actor/log_std": jnp.mean(log_std), "actor/mse": jnp.mean((mean - batch["action"]) ** 2)}
+            "actor/log_std": jnp.mean(log_std), "actor/mse": jnp.mean((mean - batch.action) ** 2)}
     return loss, info
 
 
 @partial(jax.jit, static_argnames=("config", "nets", "grid"))
-def init_iql(key, config: IQLConfig = IQLConfig(), nets: Networks = Networks(), grid: int = 0) -> IQLAgent:
-    """Fresh agent: independent initialisations of the actor, V and each critic; targets = critics."""
+def init_iql(key, config: IQLConfig = IQLConfig(), nets: Networks = Networks(), grid: int = 0,
+             hparams: dict | None = None) -> IQLAgent:
+    """Fresh agent: independent initialisations of the actor, V and each critic; targets = critics.
+    hparams: `config.hparams()` (default) or the same dict with other (traced) values."""
     b = dummy_batch(nets.config, 1, grid)
     ka, kv, kq = jax.random.split(key, 3)
     actions, _, _ = batch_actions(b)
-    actor = nets.policy.init(ka, b["features"], b["goal"])
-    value = nets.value.init(kv, b["features"], b["goal"])
-    critic = init_twin(kq, nets.q, b["features"], b["goal"], actions, config.num_critics)
-    opt_a, opt_v, opt_q = config.optimizers()
+    actor = nets.policy.init(ka, b.features, b.goal)
+    value = nets.value.init(kv, b.features, b.goal)
+    critic = init_twin(kq, nets.q, b.features, b.goal, actions, config.num_critics)
+    hp = config.hparams() if hparams is None else {k: jnp.asarray(hparams[k], jnp.float32) for k in IQL_HPARAMS}
     return IQLAgent(actor=actor, value=value, critic=critic, target_critic=critic,
-                    actor_opt=opt_a.init(actor), value_opt=opt_v.init(value), critic_opt=opt_q.init(critic),
-                    step=jnp.zeros((), jnp.int32), config=config, nets=nets)
+                    actor_opt=ADAM.init(actor), value_opt=ADAM.init(value), critic_opt=ADAM.init(critic),
+                    step=jnp.zeros((), jnp.int32), hparams=hp, config=config, nets=nets)
 
 
-def iql_update(agent: IQLAgent, batch: dict):
+def iql_update(agent: IQLAgent, batch: Batch):
     """One IQL update: (agent, batch) -> (agent, info of scalars). Pure; jit it (or scan it)."""
-    c, nets = agent.config, agent.nets
-    opt_a, opt_v, opt_q = c.optimizers()
-    next_v = jax.lax.stop_gradient(nets.value.apply(agent.value, batch["next_features"], batch["next_goal"]))
+    c, nets, hp = agent.config, agent.nets, agent.hparams
+    next_v = jax.lax.stop_gradient(nets.value.apply(agent.value, batch.next_features, batch.next_goal))
 
-    def critic_chunk(critic, chunk, j):
+    def critic_chunk(critic, chunk_v, j):
         # The twin critics (online with gradient, target without) on a chunk of the batch.
+        chunk, next_v_chunk = chunk_v
         actions, _, ref = batch_actions(chunk)
         masks = action_masks(actions, nets.config, nets.camera)  # once per chunk, shared below
-        target_qs = twin_q(nets.q, agent.target_critic, chunk["features"], chunk["goal"],
+        target_qs = twin_q(nets.q, agent.target_critic, chunk.features, chunk.goal,
                            actions[:, ref:ref + 1], masks[:, ref:ref + 1])[..., 0]
-        loss, info = critic_loss(critic, nets, chunk, chunk["next_v"], c.discount, masks)
+        loss, info = critic_loss(critic, nets, chunk, next_v_chunk, hp["discount"], masks)
         return loss, (info, jax.lax.stop_gradient(jnp.min(target_qs, axis=0)))
 
     k = critic_chunks(c.micro_batch, c.num_critics, nets, batch)
-    chunked = {key: v for key, v in batch.items() if key not in ("next_features", "next_goal")}
-    (_, (q_info, target_q)), q_grad = accumulate(critic_chunk, k)(agent.critic, dict(chunked, next_v=next_v))
+    chunked = batch.replace(next_features=None, next_goal=None)  # the critics do not read s'
+    (_, (q_info, target_q)), q_grad = accumulate(critic_chunk, k)(agent.critic, (chunked, next_v))
     q_info, target_q = combine_info(q_info), merge(target_q)
 
     (_, (v_info, adv)), v_grad = jax.value_and_grad(value_loss, has_aux=True)(
-        agent.value, nets, batch, target_q, c.expectile)
+        agent.value, nets, batch, target_q, hp["expectile"])
     (_, a_info), a_grad = jax.value_and_grad(actor_loss, has_aux=True)(
-        agent.actor, nets, batch, adv, c.beta, c.exp_adv_max)
+        agent.actor, nets, batch, adv, hp["beta"], c.exp_adv_max)
 
-    upd, value_opt = opt_v.update(v_grad, agent.value_opt, agent.value)
-    value = optax.apply_updates(agent.value, upd)
-    upd, critic_opt = opt_q.update(q_grad, agent.critic_opt, agent.critic)
-    critic = optax.apply_updates(agent.critic, upd)
-    upd, actor_opt = opt_a.update(a_grad, agent.actor_opt, agent.actor)
-    actor = optax.apply_updates(agent.actor, upd)
-    target = soft_update(agent.target_critic, critic, c.tau)
+    # The actor's learning rate follows CORL's CosineAnnealingLR(T_max = max_steps).
+    actor_lr = hp["actor_lr"] * optax.cosine_decay_schedule(1.0, c.max_steps)(agent.step)
+    value, value_opt = adam_step(agent.value, v_grad, agent.value_opt, hp["value_lr"])
+    critic, critic_opt = adam_step(agent.critic, q_grad, agent.critic_opt, hp["critic_lr"])
+    actor, actor_opt = adam_step(agent.actor, a_grad, agent.actor_opt, actor_lr)
+    target = optax.incremental_update(critic, agent.target_critic, hp["tau"])
 
-    info = {**v_info, **q_info, **a_info, "critic/target_q_mean": jnp.mean(target_q),
-            "actor/lr": optax.cosine_decay_schedule(c.actor_lr, c.max_steps)(agent.step)}
+    info = {**v_info, **q_info, **a_info, "critic/target_q_mean": jnp.mean(target_q), "actor/lr": actor_lr}
     agent = agent.replace(actor=actor, value=value, critic=critic, target_critic=target, actor_opt=actor_opt,
                           value_opt=value_opt, critic_opt=critic_opt, step=agent.step + 1)
     return agent, info

@@ -1,48 +1,45 @@
-"""The offline-RL training loop: several seeds in one vmap, K updates per jitted call.
+"""Offline-RL training: one pure `train(key, hparams)`, and the host run that drives its pieces.
 
-    make_trainer(...) -> Trainer with
-      init(keys (S,)) -> agents (S, ...)          jax.vmap(init_iql | init_td3bc)
-      update(agents, data, bank, keys (S,))       jax.jit(jax.vmap(update_k)): K updates, lax.scan
-      evaluate(agents, val arrays)                validation action error and open-loop Frechet
+    make_policy_functions(config, nets, algo_config, grid) -> PolicyTrainFunctions with
+      init(key, hparams) -> PolicyRunState         one seed's agent and loop key
+      call(run_state, data) -> (run_state, info)   K updates (one lax.scan), info the nan-mean
+                                                   over them per metric (TD3-BC's skipped actor
+                                                   steps are NaN)
+      evaluate(agent, data) -> val metrics         validation action error and open-loop Frechet
+    make_policy_train(config, nets, data) -> train(key, hparams) -> (agent, metrics)
+      the whole run as nested lax.scans (evaluation periods of `eval_every` updates, calls of K
+      updates, updates); pure, so `jax.jit(jax.vmap(train))` trains several seeds or
+      hyperparameter settings at once (purejaxrl's make_train).
 
-`fit` drives it: the whole transition table and the feature bank live on the device and batches
-are sampled in-graph; metrics (per seed, nan-mean over the K updates of a call) go to
-`metrics.jsonl`; `curves.png` draws the paper's IQL / TD3-BC figures (faded raw values, a
-rolling mean of 20 logged points, the validation curve); orbax checkpoints hold the agents, the
-loop key and the history, so a resumed run continues with exactly the numbers it would have
-produced without stopping.
+`fit_policy` drives the same `call` and `evaluate` from the host, one call at a time, for the
+progress bar, metrics.jsonl, curves.png and orbax checkpoints (`halo_jax.training.run.RunDir`: the
+same resume rule as the reward model's). Every call's key is split from the run state's loop key,
+so a resumed run continues with exactly the numbers it would have produced without stopping.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import json
-import time
-from functools import partial
-from pathlib import Path
-from typing import Callable
+from typing import Any, Callable, NamedTuple
 
+import flax.struct as struct
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from halo_jax.errors import InputError
-from halo_jax.io import atomic_write_text, save_figure, write_jsonl
 from halo_jax.rl.common import Networks
 from halo_jax.rl.iql import IQLConfig, init_iql, iql_update_k
 from halo_jax.rl.td3bc import TD3BCConfig, init_td3bc, td3bc_update_k
+from halo_jax.training.run import RunDir, load_checkpoint, progress_bar
 
-__all__ = ["TrainConfig", "Trainer", "make_trainer", "validation_metrics", "fit", "plot_curves",
-           "load_run_checkpoint", "METRICS_FILE", "CURVES_FILE"]
-
-METRICS_FILE = "metrics.jsonl"
-CURVES_FILE = "curves.png"
-CHECKPOINT_DIR = "checkpoints"
+__all__ = ["PolicyTrainConfig", "PolicyData", "PolicyRunState", "PolicyTrainFunctions", "make_policy_functions",
+           "make_policy_train", "default_policy_hparams", "validation_metrics", "fit_policy", "load_checkpoint"]
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainConfig:
+class PolicyTrainConfig:
     """The run's loop (static).
 
     Attributes:
@@ -76,6 +73,10 @@ class TrainConfig:
         if self.algo not in ("iql", "td3bc"):
             raise InputError(f"--algo: expected 'iql' or 'td3bc', got {self.algo!r}")
         k = self.updates_per_call
+        if k < 1:
+            raise InputError(f"--updates-per-call: must be >= 1, got {k}")
+        if self.batch_size < 1:
+            raise InputError(f"--batch-size: must be >= 1, got {self.batch_size}")
         for name in ("steps", "eval_every", "checkpoint_every"):
             v = getattr(self, name)
             if v <= 0 or v % k:
@@ -86,14 +87,49 @@ class TrainConfig:
             raise InputError(f"--micro-batch: must be >= 0 (0 = the whole batch), got {self.micro_batch}")
 
 
-@dataclasses.dataclass(frozen=True)
-class Trainer:
+class PolicyData(struct.PyTreeNode):
+    """The device arrays a run reads (a pytree, passed to the jitted functions as an argument).
+
+    train / val: `OfflineData.device_arrays` of the training and (the first `val_max`) validation
+    transitions (val None without a validation split); bank: (F, P, d_e) features; future:
+    (N, S+1, 2) recorded paths of the validation transitions; has_future: (N,) bool.
+    """
+
+    train: dict
+    bank: jnp.ndarray
+    val: dict | None = None
+    future: jnp.ndarray | None = None
+    has_future: jnp.ndarray | None = None
+
+    @classmethod
+    def from_offline(cls, data, val_max: int) -> "PolicyData":
+        """From an `OfflineData` (InputError without training transitions)."""
+        if len(data.train) == 0:
+            raise InputError("episodes: no training transitions (every episode went to validation?)")
+        n_val = min(len(data.val), val_max)
+        if not n_val:
+            return cls(train=data.device_arrays("train"), bank=jnp.asarray(data.bank))
+        return cls(train=data.device_arrays("train"), bank=jnp.asarray(data.bank),
+                   val={k: v[:n_val] for k, v in data.device_arrays("val").items()},
+                   future=jnp.asarray(data.val.future[:n_val]), has_future=jnp.asarray(data.val.has_future[:n_val]))
+
+
+class PolicyRunState(struct.PyTreeNode):
+    """One seed's loop state: the agent and the raw key data the next call's key is split from."""
+
+    agent: Any
+    key: jnp.ndarray
+
+
+class PolicyTrainFunctions(NamedTuple):
+    """The pure pieces of a policy run (see the module docstring); one seed each, vmap them."""
+
     init: Callable
-    update: Callable
+    call: Callable
     evaluate: Callable
-    algo_config: object
+    algo_config: Any
     nets: Networks
-    config: TrainConfig
+    config: PolicyTrainConfig
 
 
 def validation_metrics(actor_params, nets: Networks, val: dict, bank, future, has_future, horizon_s: float,
@@ -120,214 +156,168 @@ def validation_metrics(actor_params, nets: Networks, val: dict, bank, future, ha
             "val/frechet": jnp.sum(fr * w) / jnp.maximum(jnp.sum(w), 1.0)}
 
 
-@functools.lru_cache(maxsize=8)
-def make_trainer(config: TrainConfig, nets: Networks, algo_config=None, grid: int = 0, *,
-                 horizon_s: float = 3.0, dt: float = 0.1) -> Trainer:
-    """Jitted, seed-vmapped init / update / evaluate for `config.algo` (cached: equal arguments
-    share the compiled functions, so a resumed run in the same process does not recompile)."""
+def _algo_config(config: PolicyTrainConfig, algo_config):
+    if algo_config is not None:
+        return algo_config
     if config.algo == "iql":
-        ac = algo_config or IQLConfig(max_steps=config.steps, micro_batch=config.micro_batch)
-        init_one = partial(init_iql, config=ac, nets=nets, grid=grid)
-        upd_one = partial(iql_update_k, k=config.updates_per_call, batch_size=config.batch_size)
-    else:
-        ac = algo_config or TD3BCConfig(micro_batch=config.micro_batch)
-        init_one = partial(init_td3bc, config=ac, nets=nets, grid=grid)
-        upd_one = partial(td3bc_update_k, k=config.updates_per_call, batch_size=config.batch_size)
-    init = jax.jit(jax.vmap(init_one))
-    update = jax.jit(jax.vmap(upd_one, in_axes=(0, None, None, 0)), donate_argnums=0)
-
-    def ev(agents, val, bank, future, has_future):
-        return jax.vmap(lambda p: validation_metrics(p, nets, val, bank, future, has_future, horizon_s, dt))(agents.actor)
-
-    return Trainer(init=init, update=update, evaluate=jax.jit(ev), algo_config=ac, nets=nets, config=config)
+        return IQLConfig(max_steps=config.steps, micro_batch=config.micro_batch)
+    return TD3BCConfig(micro_batch=config.micro_batch)
 
 
-def _smooth(y, n=20):
-    y = np.asarray(y, float)
-    out = np.full_like(y, np.nan)
-    for i in range(len(y)):
-        w = y[max(0, i - n + 1): i + 1]
-        w = w[np.isfinite(w)]
-        out[i] = w.mean() if w.size else np.nan
-    return out
+def default_policy_hparams(config: PolicyTrainConfig, algo_config=None) -> dict:
+    """The traced hyperparameters at the algorithm config's values (dict of float32 scalars)."""
+    return _algo_config(config, algo_config).hparams()
 
 
-def plot_curves(history: list[dict], path, algo: str) -> None:
-    """The paper's figures: training losses (faded raw, rolling mean of 20) and validation curves."""
-    import matplotlib
+@functools.lru_cache(maxsize=8)
+def make_policy_functions(config: PolicyTrainConfig, nets: Networks, algo_config=None, grid: int = 0, *,
+                          horizon_s: float = 3.0, dt: float = 0.1) -> PolicyTrainFunctions:
+    """init / call / evaluate for `config.algo`, one seed each (cached: equal arguments give the
+    same functions, so their jitted versions compile once per process)."""
+    ac = _algo_config(config, algo_config)
+    init_agent = init_iql if config.algo == "iql" else init_td3bc
+    update_k = iql_update_k if config.algo == "iql" else td3bc_update_k
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    def init(key, hparams):
+        k_agent, k_loop = jax.random.split(key)
+        agent = init_agent(k_agent, ac, nets, grid, hparams)
+        return PolicyRunState(agent=agent, key=jax.random.key_data(k_loop))
 
-    if not history:
-        return
-    train_keys = (["critic/loss", "value/loss", "actor/loss"] if algo == "iql" else ["critic/loss", "actor/loss"])
-    val_keys = ["val/action_error", "val/frechet"]
-    seeds = sorted({h["seed"] for h in history})
-    fig, axes = plt.subplots(2, max(len(train_keys), 2), figsize=(4.3 * max(len(train_keys), 2), 6.5))
-    for ax, key in zip(axes[0], train_keys):
-        for s in seeds:
-            rows = [h for h in history if h["seed"] == s and key in h]
-            x = [h["step"] for h in rows]
-            y = [h[key] if h[key] is not None else np.nan for h in rows]
-            line, = ax.plot(x, y, alpha=0.25)
-            ax.plot(x, _smooth(y, 20), color=line.get_color(), label=f"seed {s}")
-        ax.set_title(f"{algo.upper()} train {key}")
-        ax.set_xlabel("update")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    for ax, key in zip(axes[1], val_keys):
-        for s in seeds:
-            rows = [h for h in history if h["seed"] == s and key in h]
-            x = [h["step"] for h in rows]
-            y = [h[key] for h in rows]
-            line, = ax.plot(x, y, alpha=0.25)
-            ax.plot(x, _smooth(y, 5), color=line.get_color(), label=f"seed {s}")
-        ax.set_title(f"{algo.upper()} validation {key}")
-        ax.set_xlabel("update")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    for ax in list(axes[0][len(train_keys):]) + list(axes[1][len(val_keys):]):
-        ax.axis("off")
-    fig.tight_layout()
-    save_figure(fig, path, dpi=90)
+    def call(state: PolicyRunState, data: PolicyData):
+        loop_key, call_key = jax.random.split(jax.random.wrap_key_data(state.key))
+        agent, info = update_k(state.agent, data.train, data.bank, call_key, k=config.updates_per_call,
+                               batch_size=config.batch_size)
+        info = {k: jnp.nanmean(v, axis=0) for k, v in info.items()}
+        return PolicyRunState(agent=agent, key=jax.random.key_data(loop_key)), info
+
+    def evaluate(agent, data: PolicyData):
+        return validation_metrics(agent.actor, nets, data.val, data.bank, data.future, data.has_future, horizon_s, dt)
+
+    return PolicyTrainFunctions(init=init, call=call, evaluate=evaluate, algo_config=ac, nets=nets, config=config)
+
+
+def _grid(data) -> int:
+    return 0 if data.train.grid_actions is None else int(data.train.grid_actions.shape[1])
+
+
+def make_policy_train(config: PolicyTrainConfig, networks: Networks, data, algo_config=None) -> Callable:
+    """The whole run in-graph: `train(key, hparams) -> (agent, metrics)`, pure, jittable, vmappable.
+
+    Args:
+      config: the loop (steps, K, eval_every; `seeds` is the host run's business, not used here).
+      networks: the networks; data: an `OfflineData` (copied to the device once).
+      algo_config: IQLConfig / TD3BCConfig (default: the paper's, as `fit_policy`).
+    Returns:
+      train(key, hparams): key a typed PRNG key (one seed), hparams `default_policy_hparams`'s
+      dict (traced: vmap over it to sweep). It returns the final agent and
+      {"train": {metric: (steps // K,) nan-means per call}, "val": {metric: (steps // eval_every,)}}
+      ("val" empty without validation transitions).
+    """
+    fns = make_policy_functions(config, networks, algo_config, _grid(data))
+    pdata = PolicyData.from_offline(data, config.val_max)
+    k = config.updates_per_call
+    per_eval, n_evals = config.eval_every // k, config.steps // config.eval_every
+    rest = (config.steps - n_evals * config.eval_every) // k
+
+    def calls(state, n):
+        return jax.lax.scan(lambda s, _: fns.call(s, pdata), state, None, length=n)
+
+    def period(state, _):
+        state, info = calls(state, per_eval)
+        val = fns.evaluate(state.agent, pdata) if pdata.val is not None else {}
+        return state, (info, val)
+
+    def train(key, hparams):
+        state = fns.init(key, hparams)
+        state, (info, val) = jax.lax.scan(period, state, None, length=n_evals)
+        info = jax.tree.map(lambda x: x.reshape(n_evals * per_eval, *x.shape[2:]), info)
+        if rest:
+            state, tail = calls(state, rest)
+            info = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), info, tail)
+        return state.agent, {"train": info, "val": val}
+
+    train.functions = fns
+    return train
 
 
 def _rows(step: int, seeds, info: dict) -> list[dict]:
-    """Per-seed rows: nan-mean over the K updates of the call (TD3-BC's skipped actor steps are NaN)."""
+    """Per-seed history rows of a call's (S,) metrics (NaN -> None: TD3-BC's skipped actor steps)."""
     host = {k: np.asarray(v) for k, v in info.items()}
-    rows = []
-    for i, s in enumerate(seeds):
-        r = {"step": step, "seed": s}
-        for k, v in host.items():
-            x = v[i]
-            m = float(np.nanmean(x)) if np.isfinite(x).any() else None
-            r[k] = m
-        rows.append(r)
-    return rows
+    return [{"step": step, "seed": s, **{k: (float(v[i]) if np.isfinite(v[i]) else None) for k, v in host.items()}}
+            for i, s in enumerate(seeds)]
 
 
-def _manager(out_dir: Path, keep: int):
-    import orbax.checkpoint as ocp
-
-    return ocp.CheckpointManager((out_dir / CHECKPOINT_DIR).absolute(), options=ocp.CheckpointManagerOptions(
-        max_to_keep=keep, enable_async_checkpointing=False, create=True))
-
-
-def load_run_checkpoint(run_dir, step: int | None = None):
-    """(state as nested dicts of NumPy arrays, meta dict) of a run directory's checkpoint."""
-    import orbax.checkpoint as ocp
-
-    root = Path(run_dir) / CHECKPOINT_DIR
-    if not root.is_dir():
-        raise InputError(f"{run_dir}: not a train-policy run directory (no {CHECKPOINT_DIR}/)")
-    mgr = ocp.CheckpointManager(root.absolute(), options=ocp.CheckpointManagerOptions(create=False))
-    step = mgr.latest_step() if step is None else step
-    if step is None:
-        raise InputError(f"{root}: holds no finished checkpoint")
-    out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore()))
-    return out["state"], out["meta"]
-
-
-def fit(data, out_dir, config: TrainConfig, nets: Networks, algo_config=None, *, transition_meta: dict | None = None,
-        progress: bool = True, stop_after: int | None = None) -> dict:
-    """Train `len(config.seeds)` agents on `data` (`OfflineData`), resuming from out_dir's checkpoint.
+def fit_policy(data, out_dir, config: PolicyTrainConfig, nets: Networks, algo_config=None, *,
+               transition_meta: dict | None = None, progress: bool = True,
+               on_step: Callable[[int], bool | None] | None = None) -> dict:
+    """Train `len(config.seeds)` agents on `data` (`OfflineData`) in the run directory `out_dir`.
 
     Args:
       data: relabelled `halo_jax.rl.transitions.OfflineData`.
-      out_dir: run directory (metrics.jsonl, curves.png, config.json, checkpoints/).
+      out_dir: run directory (`halo_jax.training.run`): a directory holding a checkpoint of the
+        same configuration is resumed from it; of another configuration, refused (InputError).
       config, nets, algo_config: the loop, the networks and the algorithm's hyperparameters.
       transition_meta: recorded in config.json (how the data were made).
-      stop_after: stop (with a checkpoint) after this many updates: simulates an interruption.
+      on_step: the interruption hook (`halo_jax.training`): called with the global update count
+        after each call of K updates; returning True checkpoints and stops.
     Returns:
-      {"agents": the seed-stacked agent pytree, "history": rows, "trainer": Trainer}.
+      {"agents": the seed-stacked agent pytree, "history": rows, "functions", "step", "bundles"}.
     """
-    import orbax.checkpoint as ocp
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from halo_jax.viz.curves import plot_policy_curves
 
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if len(data.train) == 0:
-        raise InputError("episodes: no training transitions (every episode went to validation?)")
-    grid = 0 if data.train.grid_actions is None else int(data.train.grid_actions.shape[1])
-    trainer = make_trainer(config, nets, algo_config, grid)
+    pdata = PolicyData.from_offline(data, config.val_max)
+    grid = _grid(data)
+    fns = make_policy_functions(config, nets, algo_config, grid)
     seeds = config.seeds
-    bank = jnp.asarray(data.bank)
-    train_arrays = data.device_arrays("train")
-    n_val = min(len(data.val), config.val_max)
-    val = None
-    if n_val:
-        val = {k: v[:n_val] for k, v in data.device_arrays("val").items()}
-        future = jnp.asarray(data.val.future[:n_val])
-        has_future = jnp.asarray(data.val.has_future[:n_val])
-
-    run_meta = {"train": dataclasses.asdict(config), "algo": dataclasses.asdict(trainer.algo_config),
-                "networks": nets.config.to_dict(), "data": data.meta, "transitions": transition_meta or {},
-                "grid": grid}
-    run_meta = json.loads(json.dumps(run_meta, default=str))
-    keys = jax.vmap(lambda s: jax.random.split(jax.random.key(s)))(jnp.asarray(seeds))  # (S, 2)
-    agents = trainer.init(keys[:, 0])
-    loop_key = jax.random.key_data(keys[:, 1])
+    hparams = fns.algo_config.hparams()
+    run = RunDir(out_dir, {"train": dataclasses.asdict(config), "algo": dataclasses.asdict(fns.algo_config),
+                           "networks": nets.config.to_dict(), "data": data.meta, "transitions": transition_meta or {},
+                           "grid": grid}, keep=config.keep_checkpoints)
+    init = jax.jit(jax.vmap(fns.init, in_axes=(0, None)))
+    call = jax.jit(jax.vmap(fns.call, in_axes=(0, None)), donate_argnums=0)
+    evaluate = jax.jit(jax.vmap(fns.evaluate, in_axes=(0, None)))
+    state = init(jax.vmap(jax.random.key)(jnp.asarray(seeds)), hparams)
     history: list[dict] = []
     step = 0
-    mgr = _manager(out_dir, config.keep_checkpoints)
-    if mgr.latest_step() is not None:
-        target = jax.tree.map(ocp.utils.to_shape_dtype_struct, {"agents": agents, "loop_key": loop_key})
-        restored = mgr.restore(mgr.latest_step(), args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()))
-        meta = restored["meta"]
-        if meta["run"] != run_meta:
-            raise InputError(f"{out_dir}: holds a run with a different configuration; use a new --out")
-        agents, loop_key = restored["state"]["agents"], restored["state"]["loop_key"]
-        history, step = list(meta["history"]), int(meta["step"])
-    atomic_write_text(out_dir / "config.json", json.dumps(run_meta, indent=2) + "\n")
+    restored = run.restore({"state": state})
+    if restored is not None:
+        items, meta = restored
+        state, history, step = items["state"], list(meta["history"]), int(meta["step"])
+    run.start()
 
     def save():
-        mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave({"agents": agents, "loop_key": loop_key}),
-                                               meta=ocp.args.JsonSave({"run": run_meta, "history": history,
-                                                                       "step": step})), force=True)
-        mgr.wait_until_finished()
+        run.write_metrics(history)
+        plot_policy_curves(history, run.curves_path, config.algo)
+        run.save(step, {"state": state}, {"history": history, "step": step})
 
-    k = config.updates_per_call
-    split = jax.jit(jax.vmap(lambda kd: tuple(jax.random.key_data(x) for x in jax.random.split(jax.random.wrap_key_data(kd)))))
-    columns = [TextColumn(f"[bold]train-policy {config.algo}"), BarColumn(), MofNCompleteColumn(),
-               TextColumn("{task.fields[rate]}"), TextColumn("{task.fields[info]}"), TimeElapsedColumn(),
-               TimeRemainingColumn()]
-    t0, done_here = time.perf_counter(), 0
-    with Progress(*columns, disable=not progress) as bar:
-        task = bar.add_task("train", total=config.steps, completed=step, rate="", info="")
-        while step < config.steps:
-            loop_key, call_key = split(loop_key)
-            agents, info = trainer.update(agents, train_arrays, bank, jax.random.wrap_key_data(call_key))
-            step += k
-            done_here += k
+    hooked = False
+    with progress_bar(f"train-policy {config.algo}", config.steps, step, "upd", progress) as update:
+        while step < config.steps and not hooked:
+            state, info = call(state, pdata)
+            step += config.updates_per_call
             rows = _rows(step, seeds, info)
-            if val is not None and step % config.eval_every == 0:
-                ev = trainer.evaluate(agents, val, bank, future, has_future)
+            if pdata.val is not None and step % config.eval_every == 0:
                 for i, r in enumerate(rows):
-                    r.update({m: float(v[i]) for m, v in ev.items()})
+                    r.update({m: float(v[i]) for m, v in evaluate(state.agent, pdata).items()})
             history.extend(rows)
-            rate = done_here / max(time.perf_counter() - t0, 1e-9)
-            lead = rows[0]
-            bar.update(task, completed=step, rate=f"{rate:.1f} upd/s",
-                       info=f"critic {lead.get('critic/loss') or float('nan'):.4g}")
-            if step % config.checkpoint_every == 0 or step == config.steps or (stop_after and step >= stop_after):
-                write_jsonl(out_dir / METRICS_FILE, history)
-                plot_curves(history, out_dir / CURVES_FILE, config.algo)
+            hooked = bool(on_step(step)) if on_step is not None else False
+            update(step, f"critic {rows[0].get('critic/loss') or float('nan'):.4g}")
+            if step % config.checkpoint_every == 0 or step == config.steps or hooked:
                 save()
-            if stop_after is not None and step >= stop_after:
-                break
-    write_jsonl(out_dir / METRICS_FILE, history)
-    plot_curves(history, out_dir / CURVES_FILE, config.algo)
-    mgr.close()
+    if run.latest_step() != step:
+        save()
+    run.write_metrics(history)
+    plot_policy_curves(history, run.curves_path, config.algo)
+    run.close()
     bundles = []
+    agents = state.agent
     if step >= config.steps:
         from halo_jax.export import export_policy
 
         for i, s in enumerate(seeds):
             actor = jax.tree.map(lambda x: np.asarray(x[i]), agents.actor)
             last = [h for h in history if h["seed"] == s and "val/action_error" in h]
-            bundles.append(export_policy(out_dir / f"policy_seed{s}.msgpack", actor, nets.config, meta={
+            bundles.append(export_policy(run.path / f"policy_seed{s}.msgpack", actor, nets.config, meta={
                 "algo": config.algo, "seed": s, "step": step, "reward": data.meta.get("reward"),
                 "val": {k: v for k, v in (last[-1] if last else {}).items() if k.startswith("val/")}}))
-    return {"agents": agents, "history": history, "trainer": trainer, "step": step, "bundles": bundles}
+    return {"agents": agents, "history": history, "functions": fns, "step": step, "bundles": bundles}

@@ -1,0 +1,88 @@
+"""Training-curve figures: the reward model's and the offline policies' (the paper's figures)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from halo_jax.io import save_figure
+
+__all__ = ["plot_reward_curves", "plot_policy_curves", "rolling_mean"]
+
+REWARD_PANELS = (
+    ("Plackett-Luce NLL", ("train/loss/pl", "val/loss/pl")),
+    ("total loss", ("train/loss/total", "val/loss/total")),
+    ("auxiliary losses", ("train/loss/div", "train/loss/l2", "train/loss/focal", "val/loss/div", "val/loss/l2",
+                          "val/loss/focal")),
+    ("ranking", ("train/rank/top1", "val/rank/top1", "train/rank/kendall_tau", "val/rank/kendall_tau")),
+    ("learning rate", ("optim/lr",)),
+    ("grad norm", ("train/optim/grad_norm",)),
+)
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def rolling_mean(y, n: int = 20) -> np.ndarray:
+    """Mean of the last `n` finite values at every point (NaN where there is none)."""
+    y = np.asarray(y, float)
+    out = np.full_like(y, np.nan)
+    for i in range(len(y)):
+        w = y[max(0, i - n + 1): i + 1]
+        w = w[np.isfinite(w)]
+        out[i] = w.mean() if w.size else np.nan
+    return out
+
+
+def plot_reward_curves(history: list[dict], path) -> None:
+    """PNG of the reward model's training curves per epoch: losses, ranking metrics, lr, grad norm."""
+    if not history:
+        return
+    plt = _pyplot()
+    ep = [h["epoch"] for h in history]
+    fig, axes = plt.subplots(2, 3, figsize=(13, 7))
+    for ax, (title, keys) in zip(axes.ravel(), REWARD_PANELS):
+        for k in keys:
+            ys = [h.get(k) for h in history]
+            if any(y is not None for y in ys):
+                ax.plot(ep, [np.nan if y is None else y for y in ys], label=k, ls="--" if k.startswith("val") else "-")
+        ax.set_title(title)
+        ax.set_xlabel("epoch")
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=90)
+
+
+def plot_policy_curves(history: list[dict], path, algo: str) -> None:
+    """The paper's IQL / TD3-BC figures: training losses (faded raw values, a rolling mean of 20
+    logged points) and validation curves (rolling mean of 5), one line per seed."""
+    if not history:
+        return
+    plt = _pyplot()
+    train_keys = ["critic/loss", "value/loss", "actor/loss"] if algo == "iql" else ["critic/loss", "actor/loss"]
+    val_keys = ["val/action_error", "val/frechet"]
+    seeds = sorted({h["seed"] for h in history})
+    cols = max(len(train_keys), 2)
+    fig, axes = plt.subplots(2, cols, figsize=(4.3 * cols, 6.5))
+    for row, keys, kind, window in ((0, train_keys, "train", 20), (1, val_keys, "validation", 5)):
+        for ax, key in zip(axes[row], keys):
+            for s in seeds:
+                rows = [h for h in history if h["seed"] == s and key in h]
+                x = [h["step"] for h in rows]
+                y = [np.nan if h[key] is None else h[key] for h in rows]
+                line, = ax.plot(x, y, alpha=0.25)
+                ax.plot(x, rolling_mean(y, window), color=line.get_color(), label=f"seed {s}")
+            ax.set_title(f"{algo.upper()} {kind} {key}")
+            ax.set_xlabel("update")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+        for ax in axes[row][len(keys):]:
+            ax.axis("off")
+    fig.tight_layout()
+    save_figure(fig, path, dpi=90)
