@@ -151,9 +151,10 @@ def train_bytes_per_frame(config: RewardModelConfig, n_actions: int) -> int:
     Per Transformer layer N (10 d + 2 m) + 2 H N^2 floats (the saved inputs of LayerNorms,
     qkv, attention logits and probabilities, projections and the MLP), the f32 copy of the
     input features, and 17 floats per mask pixel per action (the mask CNN's activations and
-    their block-Toeplitz operands), times 1.3 for XLA's transients. Checked against XLA:CPU's `memory_analysis()` temp size
-    per frame (the agreement is in docs/reward.md; tests check a factor of 2). The gradient
-    chunking of `halo_jax.microbatch` sizes its chunks from it.
+    their block-Toeplitz operands), times 1.3 for XLA's transients. Within 10% of XLA:CPU's
+    `memory_analysis()` temp size per frame for the paper's and the demo's reward-model steps
+    and within a factor of 2 for the IQL critics (tests check a factor of 2). The gradient
+    chunking of `halo_jax.training.microbatch` sizes its chunks from it.
     """
     n, d, m, h = config.num_patches, config.d_model, config.mlp_dim, config.num_heads
     layer = n * (10 * d + 2 * m) + 2 * h * n * n
