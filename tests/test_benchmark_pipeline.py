@@ -72,7 +72,7 @@ def test_polar_goal_hand_values():
 def test_trial_worlds_are_seeded_and_randomised():
     import dataclasses
 
-    from halo_jax.sim.world import make_world
+    from halo_jax.sim.families import make_world
 
     ev = dataclasses.replace(get_preset("tiny").eval, trials=4, world_seeds=(0, 3))
     a = E.trial_worlds("eval_lowlight", ev)
@@ -162,9 +162,13 @@ def test_table_structure(tiny_run):
     out, _, _ = tiny_run
     md = (out / "table.md").read_text()
     assert md.count("\n| ") >= 20
-    rows = list(csv.DictReader(io.StringIO((out / "table.csv").read_text())))
+    every = list(csv.DictReader(io.StringIO((out / "table.csv").read_text())))
+    rows = [r for r in every if r["seed"] == "all"]
     expected = [(s, m) for s in SCENARIOS for m in METHODS if m in OURS or m in PAPER_TABLE1[s]]
     assert [(r["scenario"], r["method"]) for r in rows] == expected
+    # One seed in the tiny preset: each of our cells has its seed-0 row beside the pooled one.
+    assert [(r["scenario"], r["method"]) for r in every if r["seed"] == "0"] == \
+        [(s, m) for s, m in expected if m in OURS]
     for r in rows:
         if r["method"] == "vanp":  # not reimplemented: the paper's number only
             assert r["success_pct"] == "" and r["paper_success_pct"] != ""

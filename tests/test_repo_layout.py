@@ -84,20 +84,18 @@ def test_issue_numbers_in_prose_are_caught_but_strings_and_colours_are_not():
 # The core modules that may sit at the package root; everything else lives in a subpackage.
 CORE_MODULES = {"__init__", "_lazy", "cli", "errors", "export", "geometry", "io", "losses", "metrics",
                 "preferences", "robots"}
-MOVING_ELSEWHERE = {"microbatch"}  # moves into halo_jax/training/ on the training branch
 
 
 def test_package_root_holds_only_the_core_and_subpackages():
     root = Path(halo_jax.__file__).parent
     modules = {p.stem for p in root.glob("*.py")}
-    assert modules - CORE_MODULES - MOVING_ELSEWHERE == set()
+    assert modules - CORE_MODULES == set()
     packages = {p.parent.name for p in root.glob("*/__init__.py")}
-    assert {"bench", "viz", "sim", "nn", "data", "benchmark", "commands"} <= packages
+    assert {"bench", "viz", "sim", "nn", "data", "benchmark", "commands", "training", "robot"} <= packages
 
 
 # Every command module implements the same two-function protocol of `halo_jax.cli`.
 COMMAND_PROTOCOL = {"register", "run"}
-KNOWN_DUPLICATES = {"TrainConfig", "fit", "plot_curves"}  # renamed on the training branch
 
 
 def test_no_two_public_classes_or_functions_share_a_name():
@@ -112,5 +110,5 @@ def test_no_two_public_classes_or_functions_share_a_name():
             if name in COMMAND_PROTOCOL and mod.__name__.startswith("halo_jax.commands."):
                 continue
             where[name].append(mod.__name__)
-    shared = {n: ms for n, ms in where.items() if len(ms) > 1 and n not in KNOWN_DUPLICATES}
+    shared = {n: ms for n, ms in where.items() if len(ms) > 1}
     assert not shared, shared

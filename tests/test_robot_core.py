@@ -118,9 +118,9 @@ def test_core_scan_timeout_when_the_planner_reads_the_scan():
 
 def test_controller_policy_command_matches_the_hand_made_policy(bundles):
     from halo_jax.robot.controller import build_controller
-    from halo_jax.robot.presets import get_preset
+    from halo_jax.robot.presets import node_preset
 
-    ctl = build_controller(preset=get_preset("jackal"), bundle=str(bundles[0]))
+    ctl = build_controller(preset=node_preset("jackal"), bundle=str(bundles[0]))
     assert ctl.method == "policy" and ctl.image_size == IMAGE and ctl.encoder_name == "patchproj"
     frame = np.random.default_rng(0).integers(0, 256, (64, 113, 3), dtype=np.uint8)
     for goal_xy in [(3.0, 0.0), (2.0, 2.0), (1.0, -3.0)]:
@@ -135,9 +135,9 @@ def test_controller_policy_command_matches_the_hand_made_policy(bundles):
 
 def test_controller_clamps_to_the_robot_preset(bundles):
     from halo_jax.robot.controller import build_controller
-    from halo_jax.robot.presets import get_preset
+    from halo_jax.robot.presets import node_preset
 
-    ctl = build_controller(preset=get_preset("jackal"), bundle=str(bundles[0]))
+    ctl = build_controller(preset=node_preset("jackal"), bundle=str(bundles[0]))
     np.testing.assert_allclose(ctl.clamp((5.0, -9.0)), (2.0, -2.0))
     np.testing.assert_allclose(ctl.clamp((-1.0, 0.5)), (0.0, 0.5))
     np.testing.assert_allclose(ctl.clamp((float("nan"), 0.5)), (0.0, 0.0))
@@ -145,9 +145,9 @@ def test_controller_clamps_to_the_robot_preset(bundles):
 
 def test_halo_dwa_controller_scores_with_the_bundle(bundles):
     from halo_jax.robot.controller import build_controller
-    from halo_jax.robot.presets import get_preset
+    from halo_jax.robot.presets import node_preset
 
-    ctl = build_controller(preset=get_preset("jackal"), reward=str(bundles[1]), dwa=True)
+    ctl = build_controller(preset=node_preset("jackal"), reward=str(bundles[1]), dwa=True)
     frame = np.full((64, 113, 3), 128, np.uint8)
     cmd, _ = ctl.tick(frame, None, (0.0, 0.0), (4.0, 0.0))
     # From rest the dynamic window allows at most acc_v / control_hz = 0.4 m/s; heading straight on.

@@ -69,9 +69,9 @@ def bench_drive_tick(ticks: int = 30) -> dict:
     patchproj and ViT-S/14 x policy and HALO+DWA. value: the slower built-in (patchproj) p50."""
     from halo_jax.nn.dinov2 import ARCHS, Dinov2Encoder, init_params
     from halo_jax.robot.controller import build_controller
-    from halo_jax.robot.presets import get_preset
+    from halo_jax.robot.presets import node_preset
 
-    preset = get_preset("jackal")
+    preset = node_preset("jackal")
     jpeg = _frame_jpeg()
     cfg = ARCHS["vits14"]
     vit = Dinov2Encoder(config=cfg, params=init_params(cfg, seed=0), pos_interp="official", weights_file="(random)",

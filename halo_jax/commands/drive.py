@@ -54,10 +54,10 @@ def parse_size(text: str | None, flag: str):
     return w, h
 
 
-def node_preset(args):
-    from halo_jax.robot.presets import get_preset, load_node_topics
+def preset_from_args(args):
+    from halo_jax.robot.presets import node_preset, load_node_topics
 
-    return load_node_topics(args.topics) if args.topics else get_preset(args.robot)
+    return load_node_topics(args.topics) if args.topics else node_preset(args.robot)
 
 
 def run(args) -> int:
@@ -66,7 +66,7 @@ def run(args) -> int:
     from halo_jax.errors import InputError
     from halo_jax.robot.core import NodeConfig
 
-    preset = node_preset(args)
+    preset = preset_from_args(args)
     for flag in ("bundle", "reward", "weights"):
         path = getattr(args, flag)
         if path is not None and not Path(path).is_file():

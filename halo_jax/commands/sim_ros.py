@@ -34,12 +34,12 @@ def register(sub) -> None:
 def run(args) -> int:
     from pathlib import Path
 
-    from halo_jax.commands.drive import node_preset
+    from halo_jax.commands.drive import preset_from_args
     from halo_jax.errors import InputError
     from halo_jax.robot.rosenv import ros_missing
     from halo_jax.robot.sim_node import SimNodeConfig, run_sim
 
-    preset = node_preset(args)
+    preset = preset_from_args(args)
     for flag, value, ok in (("--dt", args.dt, args.dt > 0), ("--image-height", args.image_height, args.image_height >= 14),
                             ("--real-time-factor", args.real_time_factor, args.real_time_factor > 0),
                             ("--max-time", args.max_time, args.max_time >= 0),

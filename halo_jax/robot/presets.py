@@ -30,7 +30,7 @@ from halo_jax.errors import InputError
 from halo_jax.geometry import CameraConfig
 from halo_jax.robots import RobotConfig
 
-__all__ = ["NodePreset", "PRESETS", "IMAGE_TYPES", "SCAN_TYPES", "get_preset", "load_node_topics", "camera_preset"]
+__all__ = ["NodePreset", "PRESETS", "IMAGE_TYPES", "SCAN_TYPES", "node_preset", "load_node_topics", "camera_preset"]
 
 IMAGE_TYPES = ("CompressedImage", "Image")
 SCAN_TYPES = ("LaserScan",)
@@ -91,7 +91,7 @@ PRESETS: dict[str, NodePreset] = {
 }
 
 
-def get_preset(name: str) -> NodePreset:
+def node_preset(name: str) -> NodePreset:
     """The preset called `name` ('jackal' or 'spot')."""
     if name not in PRESETS:
         raise InputError(f"--robot: unknown robot {name!r}; choose {', '.join(PRESETS)} or pass --topics FILE")
