@@ -6,7 +6,7 @@ import pytest
 from halo_jax.nn.policy import ActionScale
 from halo_jax.rl.goals import goal_in_frame, hindsight_goals
 from halo_jax.rl.rewards import RewardConfig
-from halo_jax.rl.transitions import TransitionConfig, build_offline_data
+from halo_jax.rl.transitions import TransitionConfig, build_offline_data, episode_transitions
 
 
 def test_goal_in_frame_hand_value():
@@ -120,3 +120,27 @@ def test_bad_inputs_raise_input_errors(tmp_path, train_data):
         build_offline_data([ep], [np.zeros((len(ep), 16, 8), np.float16)], TransitionConfig(), RewardConfig(kind="halo"))
     with pytest.raises(InputError, match="features have"):
         build_offline_data([ep], [np.zeros((3, 16, 8), np.float16)], TransitionConfig(), RewardConfig(kind="her"))
+
+
+def test_the_action_is_the_twist_that_moves_the_robot_to_the_next_frame(tmp_path):
+    # A drive recorded as odometry does it: the twist of frame t is the velocity that carried the
+    # robot into frame t (pose[t] = rollout(pose[t-1], twist[t])). Transition t must hold the
+    # action that takes frame t to t+1 (the twist of t+1), and the one before it as prev_action.
+    from halo_jax.data.episode import read_episode, write_episode
+    from halo_jax.geometry import rollout_from_pose
+
+    n, dt = 12, 0.2
+    twist = np.stack([np.linspace(0.2, 1.6, n), np.linspace(-0.8, 0.8, n)], -1)
+    pose = np.zeros((n, 3))
+    for t in range(1, n):
+        pose[t] = np.asarray(rollout_from_pose(pose[t - 1], twist[t], dt, dt))[-1]
+    write_episode(tmp_path / "ep", stamps=np.arange(n) * dt, pose=pose, v=twist[:, 0], omega=twist[:, 1],
+                  images=[np.zeros((8, 8, 3), np.uint8)] * n, meta={})
+    ep = read_episode(tmp_path / "ep")
+    tr = episode_transitions(ep, 0, 0, TransitionConfig(), np.random.default_rng(0))
+    np.testing.assert_allclose(tr.action, twist[1:], atol=1e-6)
+    np.testing.assert_allclose(tr.prev_action, twist[:-1], atol=1e-6)
+    # Holding transition t's action from frame t's pose for one step lands on frame t+1.
+    for t in range(n - 1):
+        nxt = np.asarray(rollout_from_pose(pose[t], tr.action[t], dt, dt))[-1]
+        np.testing.assert_allclose(nxt, pose[t + 1], atol=1e-4)

@@ -5,7 +5,9 @@ Every frame t < T-1 of an episode yields one transition (s_t, a_t, r_t, s_t+1, d
 * state: the frame's patch features (an index into a feature bank) + the goal in the robot frame
   at t as (distance m, bearing rad); s_t+1 carries the same world goal in the frame of t+1.
   The goals are hindsight goals (`halo_jax.rl.goals`).
-* action: the recorded (v, omega), clipped and normalised to [-1, 1] by the robot's limits.
+* action: the recorded (v, omega) that moved the robot from frame t to t+1 (the odometry twist
+  of frame t+1: a twist is the velocity that carried the robot into its frame), clipped and
+  normalised to [-1, 1] by the robot's limits; the twist of frame t is the previous action.
 * reward: the HALO or the hand-engineered reward (`halo_jax.rl.rewards`).
 * grid augmentation (optional, ours; off by default): each
   frame also carries its whole action grid (reference = recorded action at index 12) and each
@@ -244,7 +246,10 @@ def episode_transitions(episode, episode_id: int, frame_offset: int, config: Tra
         frame=frame_offset + np.arange(n, dtype=np.int64),
         next_frame=frame_offset + np.arange(1, n + 1, dtype=np.int64),
         goal=polar, next_goal=next_polar, goal_xy=xy,
-        action=action[:n], prev_action=np.concatenate([action[:1], action[: n - 1]], 0),
+        # The odometry twist of frame t is the velocity that carried the robot INTO frame t; the
+        # motion t -> t+1 is the twist of frame t+1. So transition t's action is the twist of
+        # t+1, and the twist of t is the action before it.
+        action=action[1: n + 1], prev_action=action[:n],
         done=done, reward=np.zeros((n,), np.float32),
         future=future[:n], has_future=has_future[:n],
     )
