@@ -85,11 +85,11 @@ def enable_compilation_cache() -> str | None:
     The benchmark compiles the same programs again and again: the HER runs the HALO runs'
     update steps, a resumed run everything it compiled before. Cached executables are loaded
     instead of recompiled (same programs, same numbers). Location: $JAX_COMPILATION_CACHE_DIR,
-    else $XDG_CACHE_HOME/halo-jax/jax (default ~/.cache/halo-jax/jax); HALO_JAX_NO_CACHE=1 turns it off.
+    else $XDG_CACHE_HOME/halo-jax/jax (default ~/.cache/halo-jax/jax); HALO_JAX_NO_CACHE=1 turns it off (0 or empty leaves it on).
     """
     import jax
 
-    if os.environ.get("HALO_JAX_NO_CACHE"):
+    if os.environ.get("HALO_JAX_NO_CACHE", "") not in ("", "0"):
         return None
     current = jax.config.jax_compilation_cache_dir
     if current:
