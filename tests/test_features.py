@@ -10,7 +10,7 @@ import pytest
 
 from halo_jax.cli import main
 from halo_jax.data.episode import read_episode, write_episode
-from halo_jax.data.features import (FEATURES_FILE, META_FILE, PARTIAL_FILE, PROGRESS_FILE, EvalTransform,
+from halo_jax.data.features import (FEATURES_FILE, META_FILE, PROGRESS_FILE, EvalTransform,
                                     eval_transform, read_features, transformed_camera, write_features)
 from halo_jax.errors import InputError
 from halo_jax.nn.encoders import PatchProjEncoder

@@ -30,9 +30,8 @@ import math
 from halo_jax.data.extract import ExtractConfig
 from halo_jax.errors import InputError
 from halo_jax.geometry import CameraConfig
-from halo_jax.losses import LossWeights
 from halo_jax.nn.policy import ActionScale, NetworkConfig
-from halo_jax.nn.reward_model import ActionGridConfig, RewardModelConfig
+from halo_jax.nn.reward_model import RewardModelConfig
 from halo_jax.planning.dwa import DWAConfig
 from halo_jax.reward.dataset import DatasetConfig
 from halo_jax.reward.train import RewardTrainConfig
