@@ -111,8 +111,8 @@ def preset(name: str) -> TopicMap:
                          f"{', '.join(PRESETS)} or pass --topics FILE") from None
 
 
-def load_topic_map(path) -> TopicMap:
-    """Read a custom topic map from a YAML (.yaml/.yml) or JSON file; see the module docstring."""
+def read_map_file(path):
+    """The parsed content of a YAML (.yaml/.yml) or JSON file; a parse error names its line and column."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -120,11 +120,10 @@ def load_topic_map(path) -> TopicMap:
         raise InputError(f"{path}: cannot read ({err.strerror or err})") from None
     try:
         if path.suffix.lower() == ".json":
-            data = json.loads(text)
-        else:
-            import yaml
+            return json.loads(text)
+        import yaml
 
-            data = yaml.safe_load(text)
+        return yaml.safe_load(text)
     except Exception as err:  # noqa: BLE001 - any parser error is the file's fault
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         mark = getattr(err, "problem_mark", None) or getattr(err, "context_mark", None)
@@ -135,7 +134,11 @@ def load_topic_map(path) -> TopicMap:
             first = f"line {err.lineno}, column {err.colno}: {err.msg}"
         raise InputError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'} "
                          f"({first})") from None
-    return topic_map_from_data(data, path)
+
+
+def load_topic_map(path) -> TopicMap:
+    """Read a custom topic map from a YAML (.yaml/.yml) or JSON file; see the module docstring."""
+    return topic_map_from_data(read_map_file(path), path)
 
 
 def topic_map_from_data(data, where) -> TopicMap:

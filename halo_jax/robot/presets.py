@@ -25,7 +25,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from halo_jax.data.topics import JACKAL, SPOT, TopicMap, topic_map_from_data
+from halo_jax.data.topics import JACKAL, SPOT, TopicMap, read_map_file, topic_map_from_data
 from halo_jax.errors import InputError
 from halo_jax.geometry import CameraConfig
 from halo_jax.robots import RobotConfig
@@ -106,20 +106,8 @@ def _strip_type(value, field: str, where) -> str:
 
 def load_node_topics(path) -> NodePreset:
     """A NodePreset from a YAML / JSON topic map (see the module docstring)."""
-    import json
-
-    import yaml
-
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as err:
-        raise InputError(f"{path}: cannot read ({err.strerror or err})") from None
-    try:
-        data = json.loads(text) if path.suffix.lower() == ".json" else yaml.safe_load(text)
-    except Exception as err:  # noqa: BLE001 - any parser error is the file's fault
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise InputError(f"{path}: not valid YAML/JSON ({first})") from None
+    data = read_map_file(path)
     if not isinstance(data, dict):
         raise InputError(f"{path}: expected a mapping of topic fields")
     node = {k: data.pop(k) for k in _NODE_FIELDS if k in data}
