@@ -33,7 +33,7 @@ import msgpack
 import numpy as np
 
 from halo_jax.errors import InputError
-from halo_jax.io import atomic_write_bytes
+from halo_jax.io import atomic_write_bytes, read_input_bytes
 
 __all__ = ["REWARD_FORMAT", "export_reward", "read_reward_bundle", "load_reward", "RewardScorer"]
 
@@ -215,14 +215,7 @@ def jax_to_numpy(tree):
 
 def _read_bundle(path: Path, kind: str, fmt: str, version: int) -> dict:
     """The raw msgpack dict of a `kind` bundle, its format tag and version checked."""
-    if path.is_dir():
-        raise InputError(f"{path}: is a directory, expected a {kind} bundle file")
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such bundle") from None
-    except OSError as err:
-        raise InputError(f"{path}: cannot read ({err.strerror})") from None
+    data = read_input_bytes(path, f"a {kind} bundle file", missing="no such bundle")
     try:
         raw = msgpack.unpackb(data, raw=False, strict_map_key=True)
     except Exception as err:  # noqa: BLE001 - truncated, extra data, too deep: whatever the decoder says

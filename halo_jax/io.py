@@ -15,8 +15,24 @@ import tempfile
 import uuid
 from pathlib import Path
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "write_jsonl", "save_figure", "atomic_save_npy",
+from halo_jax.errors import InputError
+
+__all__ = ["read_input_bytes", "atomic_write_bytes", "atomic_write_text", "write_jsonl", "save_figure", "atomic_save_npy",
            "temp_dir_beside", "remove_stale_temporaries", "locked", "Busy"]
+
+
+def read_input_bytes(path, expected: str, *, missing: str = "not found") -> bytes:
+    """The bytes of an input file, or one InputError line naming it: a directory (`expected`
+    says what should be there), missing (`missing`), or unreadable (the OS's reason)."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{path}: is a directory, expected {expected}")
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(f"{path}: {missing}") from None
+    except OSError as err:
+        raise InputError(f"{path}: cannot read ({err.strerror})") from None
 
 
 def atomic_write_bytes(path, data: bytes, *, fsync: bool = False) -> Path:

@@ -56,3 +56,17 @@ def test_temp_dirs_stale_removal_and_lock(tmp_path):
         assert r.stdout.strip() == "busy", r.stderr
     with locked(tmp_path):  # released: taken again at once
         pass
+
+
+def test_read_input_bytes_names_the_file(tmp_path):
+    import pytest
+
+    from halo_jax.errors import InputError
+    from halo_jax.io import read_input_bytes
+
+    (tmp_path / "f").write_bytes(b"abc")
+    assert read_input_bytes(tmp_path / "f", "a file") == b"abc"
+    with pytest.raises(InputError, match=r"is a directory, expected a bundle"):
+        read_input_bytes(tmp_path, "a bundle")
+    with pytest.raises(InputError, match=r"/nope: no such bundle$"):
+        read_input_bytes(tmp_path / "nope", "a bundle", missing="no such bundle")

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from halo_jax.errors import InputError
+from halo_jax.io import read_input_bytes
 
 __all__ = [
     "QUESTIONS", "DANGER", "FORMAT_NAME", "FORMAT_VERSION", "CSV_HEADER", "CORRECTIVE_V_LIM",
@@ -184,16 +185,7 @@ def loads_json(text, where: str):
 
 def read_json_file(path) -> object:
     """`loads_json` of a file, with one line naming it if it is missing, a directory or unreadable."""
-    path = Path(path)
-    if path.is_dir():
-        raise InputError(f"{path}: is a directory, expected a JSON file")
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{path}: not found") from None
-    except OSError as err:
-        raise InputError(f"{path}: cannot read ({err.strerror})") from None
-    return loads_json(data, str(path))
+    return loads_json(read_input_bytes(path, "a JSON file"), str(path))
 
 
 def check_corrective(v: float, w: float, where: str, *, v_lim=None, w_lim=None,
@@ -425,12 +417,11 @@ def import_answers(path, num_frames: int) -> Answers:
     if not path.is_file():
         raise InputError(f"{path}: not found")
     if fmt == "csv":
+        data = read_input_bytes(path, "an answers file (.csv or .json)")
         try:
-            text = path.read_bytes().decode("utf-8")
+            text = data.decode("utf-8")
         except UnicodeDecodeError:
             raise InputError(f"{path}: not UTF-8 text") from None
-        except OSError as err:
-            raise InputError(f"{path}: cannot read ({err.strerror})") from None
         return answers_from_csv(text, num_frames, str(path))
     answers, _ = answers_from_json(read_json_file(path), str(path))
     if len(answers) != num_frames:
