@@ -19,6 +19,11 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # they compile several times faster and still run in float32 (set in the environment, so the
 # subprocesses some tests start inherit it).
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
+# XLA:CPU's MLIR fusion emitters spend most of a small program's compile time; its older
+# LLVM emitters compile the same programs with the same float32 semantics in about a third less
+# CPU time (tests/README.md gives the figures). Added to, never replacing, the user's flags.
+if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
 os.environ.setdefault("MPLBACKEND", "Agg")
 if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
     # Made by the first process of the session (the xdist controller, or the only process with
