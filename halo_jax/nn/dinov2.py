@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from halo_jax.errors import InputError
+from halo_jax.nn.dinov2_kernels import block_forward, layer_norm
 
 # ImageNet statistics, as in DINOv2's eval transform (dinov2/data/transforms.py).
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -148,13 +149,9 @@ class Dinov2(nn.Module):
     @nn.compact
     def __call__(self, images):
         c = self.config
-        b, h, w, _ = images.shape
-        p, g = c.patch_size, c.grid
-        x = images.astype(jnp.float32) * (1.0 / 255.0)
-        x = (x - jnp.asarray(IMAGENET_MEAN, jnp.float32)) / jnp.asarray(IMAGENET_STD, jnp.float32)
+        b, g = images.shape[0], c.grid
         # The 14x14 stride-14 convolution as one matmul over flattened (row, col, channel) patches.
-        x = x.reshape(b, g, p, g, p, 3).transpose(0, 1, 3, 2, 4, 5).reshape(b, g * g, p * p * 3)
-        x = nn.Dense(c.embed_dim, name="patch_embed")(x)
+        x = nn.Dense(c.embed_dim, name="patch_embed")(_patch_rows(images, c))
         cls = self.param("cls_token", nn.initializers.normal(1e-6), (1, 1, c.embed_dim))
         pos = self.param("pos_embed", nn.initializers.normal(0.02), (1, 1 + g * g, c.embed_dim))
         x = jnp.concatenate([jnp.broadcast_to(cls, (b, 1, c.embed_dim)), x], axis=1) + pos
@@ -164,9 +161,38 @@ class Dinov2(nn.Module):
         return x[:, 1:]
 
 
+def _patch_rows(images, config: Dinov2Config):
+    """uint8 (B, S, S, 3) -> ImageNet-normalised patches (B, grid², 14·14·3) in (row, col, channel) order."""
+    b = images.shape[0]
+    p, g = config.patch_size, config.grid
+    x = images.astype(jnp.float32) * (1.0 / 255.0)
+    x = (x - jnp.asarray(IMAGENET_MEAN, jnp.float32)) / jnp.asarray(IMAGENET_STD, jnp.float32)
+    return x.reshape(b, g, p, g, p, 3).transpose(0, 1, 3, 2, 4, 5).reshape(b, g * g, p * p * 3)
+
+
+def dinov2_forward(params, images, config: Dinov2Config):
+    """The inference forward on our parameter tree (unjitted): the `Dinov2` module's function,
+    written with the XLA:CPU kernels of `halo_jax.nn.dinov2_kernels` (equal to float rounding)."""
+    b, d = images.shape[0], config.embed_dim
+    pe = params["patch_embed"]
+    x = jnp.dot(_patch_rows(images, config), pe["kernel"]) + pe["bias"]
+    cls = jnp.broadcast_to(params["cls_token"], (b, 1, d))
+    x = jnp.concatenate([cls, x], axis=1) + params["pos_embed"]
+    for i in range(config.depth):
+        x = block_forward(params[f"blocks_{i}"], x, num_heads=config.num_heads, eps=config.layer_norm_eps)
+    return layer_norm(x[:, 1:], params["norm"]["scale"], params["norm"]["bias"], config.layer_norm_eps)
+
+
 @functools.partial(jax.jit, static_argnames=("config",))
 def apply_dinov2(params, images, *, config: Dinov2Config):
     """Jitted forward: params (our tree), images uint8 (B, S, S, 3) -> (B, N, D) float32."""
+    return dinov2_forward(params, images, config)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def apply_dinov2_reference(params, images, *, config: Dinov2Config):
+    """The same forward through the plain Flax `Dinov2` module (the reference the kernels are
+    tested against, and the "before" of the encoder's A/B timings)."""
     return Dinov2(config).apply({"params": params}, images)
 
 
