@@ -7,7 +7,9 @@ rule), checks the tokens agree (max |diff|, bound 1e-4), then times both at the 
 (batch 8, uint8 224 x 224): after two warm-up calls each, `--rounds` rounds, each `--reps` calls of
 every variant of ours then `--reps` of torch. Each call's wall time and the process's CPU time
 (`time.process_time`, all threads) are recorded, with the 1-minute load average. The figure of each
-model is the median over all its calls; the ratio is ours / torch in images/s.
+model is the median over all its calls; the ratio is ours / torch in images/s. Under load, CPU time
+per batch is the steadier figure; `--torch-1thread` adds torch on one thread, whose CPU time holds
+no OpenMP spin-waiting.
 
 `--variant NAME` (repeatable) times other forms of our forward side by side (see VARIANTS), so a
 change is measured against the default in the same process. On a shared machine only the ratio
@@ -77,6 +79,9 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--variant", action="append", default=None,
                     help="forms of ours to time (default: all known: ours, flax when present)")
+    ap.add_argument("--torch-1thread", action="store_true",
+                    help="also time torch on one thread: its CPU time then holds no spin-waiting, "
+                         "a load-robust measure of its work per batch")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     args = ap.parse_args(argv)
 
@@ -112,6 +117,15 @@ def main(argv=None) -> int:
         parity[n] = float(np.abs(np.asarray(fn(jimages)) - reference).max())
     calls = {n: (lambda fn=fn: jax.block_until_ready(fn(jimages))) for n, fn in fns.items()}
     calls["torch"] = torch_fn
+    if args.torch_1thread:
+        def torch_1thread():
+            torch.set_num_threads(1)
+            try:
+                return torch_fn()
+            finally:
+                torch.set_num_threads(2)
+
+        calls["torch_1t"] = torch_1thread
     for fn in calls.values():  # warm-up (compiles ours)
         fn()
         fn()
@@ -136,7 +150,7 @@ def main(argv=None) -> int:
         med = statistics.median(wall[n])
         res["models"][n] = {"images_per_s": args.batch / med, "median_s": med,
                             "cpu_s_per_batch": statistics.median(cpu[n]),
-                            "max_abs_diff_vs_torch": parity.get(n, 0.0)}
+                            "max_abs_diff_vs_torch": parity.get(n)}
     for n in names:
         res["models"][n]["ratio_vs_torch"] = res["models"][n]["images_per_s"] / res["models"]["torch"]["images_per_s"]
     if args.json:
@@ -146,8 +160,9 @@ def main(argv=None) -> int:
           f"({os.cpu_count()} cores), jax {jax.__version__}, torch {torch.__version__}")
     print(f"{'model':8s} {'images/s':>9s} {'CPU s/batch':>12s} {'x torch':>8s} {'max|diff|':>10s}")
     for n, m in res["models"].items():
-        print(f"{n:8s} {m['images_per_s']:9.2f} {m['cpu_s_per_batch']:12.3f} "
-              f"{m.get('ratio_vs_torch', 1.0):8.2f} {m['max_abs_diff_vs_torch']:10.1e}")
+        ratio = f"{m['ratio_vs_torch']:8.2f}" if "ratio_vs_torch" in m else f"{'-':>8s}"
+        diff = f"{m['max_abs_diff_vs_torch']:10.1e}" if n in parity else f"{'-':>10s}"
+        print(f"{n:8s} {m['images_per_s']:9.2f} {m['cpu_s_per_batch']:12.3f} {ratio} {diff}")
     return 0
 
 

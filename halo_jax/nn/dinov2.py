@@ -4,7 +4,10 @@ The frozen encoder of HALO (paper: "DINOv2 ViT-S/14 patch features"). The networ
 register-free DINOv2 ViT: 14 x 14 patch embedding, CLS token, learned positional embedding,
 pre-norm blocks `x + ls1(attn(norm1(x)))`, `x + ls2(mlp(norm2(x)))` with LayerScale, exact (erf)
 GELU, LayerNorm eps 1e-6, a final LayerNorm. `apply_dinov2` returns the normed patch tokens (the
-CLS token is dropped): (B, 256, 384) for ViT-S/14 at 224 x 224.
+CLS token is dropped): (B, 256, 384) for ViT-S/14 at 224 x 224. It runs `dinov2_forward`, the
+network as pure functions on the Flax module's parameter tree with the XLA:CPU kernels of
+`halo_jax.nn.dinov2_kernels`; the Flax modules (`Dinov2`, `apply_dinov2_reference`) define the
+tree and are the reference those kernels are tested against.
 
 Reading weight files and converting their layouts into this module's parameter tree is
 `halo_jax.nn.dinov2_weights` (`load_encoder`).
