@@ -24,6 +24,8 @@ import numpy as np
 __all__ = [
     "discrete_frechet",
     "continuous_frechet",
+    "simplify_polyline",
+    "continuous_frechet_bounded",
     "path_length",
     "normalized_trajectory_length",
     "success_rate",
@@ -245,6 +247,85 @@ def continuous_frechet(p, q) -> float:
         else:
             a = mid + 1
     return float(c[b])
+
+
+def _stretch_bound(v) -> float:
+    """An upper bound on the continuous Frechet distance between the polyline `v` (k, 2) and its
+    chord [v[0], v[-1]], from two explicit reparameterisations (each a valid coupling, so the
+    smaller of their maxima bounds the infimum):
+
+    * projection: when the vertices' projections onto the chord's line are non-decreasing along
+      `v`, couple each point with its nearest point of the chord (the clipped projection, which
+      then moves monotonically from v[0] to v[-1]); the distance is largest at a vertex (the
+      distance to a segment is convex along each edge).
+    * three phases: the chord waits at v[0] while the path runs to a vertex v_k, moves to
+      v[-1] while the path waits at v_k, and waits there while the path runs on; the maximum
+      is max(max_{i<=k} |v_i - v_0|, max_{i>=k} |v_i - v_end|) (again largest at vertices),
+      minimised over k.
+    """
+    a, b = v[0], v[-1]
+    da = np.linalg.norm(v - a, axis=-1)
+    db = np.linalg.norm(v - b, axis=-1)
+    three = float(np.min(np.maximum(np.maximum.accumulate(da), np.maximum.accumulate(db[::-1])[::-1])))
+    d = b - a
+    dd = float(d @ d)
+    if dd > 0.0:
+        t = (v - a) @ d / dd
+        if np.all(np.diff(t) >= 0.0):
+            near = a + np.clip(t, 0.0, 1.0)[:, None] * d
+            return min(three, float(np.max(np.linalg.norm(v - near, axis=-1))))
+    return three
+
+
+def simplify_polyline(p, tol: float):
+    """A sub-polyline of `p` through some of its vertices (first and last kept) within a proven
+    continuous Frechet distance of it.
+
+    Greedy: from each kept vertex the stretch is extended vertex by vertex while
+    `_stretch_bound` of the stretch against its chord stays <= `tol`. Matching every stretch of
+    `p` with its chord (the stretches share their end vertices) is a reparameterisation of the
+    whole path, so the Frechet distance between `p` and the result is at most the largest
+    stretch bound, which is returned. Points repeated in a row are dropped first (they change
+    no Frechet distance).
+
+    Args:
+      p: (n, 2) points (n >= 1); tol: the largest stretch bound allowed (units of the points).
+    Returns:
+      (q, bound): q (k, 2) float64 vertices of `p`, bound <= tol with d_F(p, q) <= bound.
+    """
+    p = np.asarray(p, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 1:
+        raise ValueError(f"simplify_polyline: p must be (n >= 1, 2), got shape {p.shape}")
+    p = p[np.concatenate([[True], np.any(np.diff(p, axis=0) != 0.0, axis=-1)])]
+    keep, bound, i, n = [0], 0.0, 0, len(p)
+    while i < n - 1:
+        j, best = i + 1, 0.0  # one edge is its own chord
+        while j + 1 < n:
+            b = _stretch_bound(p[i: j + 2])
+            if b > tol:
+                break
+            j, best = j + 1, max(best, b)
+        keep.append(j)
+        bound = max(bound, best)
+        i = j
+    return p[keep], bound
+
+
+def continuous_frechet_bounded(p, q, tol: float = 0.05):
+    """The continuous Frechet distance of `p` and `q` to within a proven bound, fast.
+
+    Both paths are simplified (`simplify_polyline`, each within `tol`), and the exact distance
+    of the simplified pair is computed (`continuous_frechet`). By the triangle inequality of the
+    Frechet distance, |d_F(p, q) - d_F(p', q')| <= d_F(p, p') + d_F(q, q') <= bound_p + bound_q
+    (<= 2 tol). A robot's paths are smooth, so a 200-step path keeps a few dozen vertices and
+    the exact algorithm's cost (quadratic to cubic in the vertices) drops accordingly.
+
+    Returns:
+      (value, error_bound): floats, with |value - continuous_frechet(p, q)| <= error_bound.
+    """
+    ps, bp = simplify_polyline(p, tol)
+    qs, bq = simplify_polyline(q, tol)
+    return continuous_frechet(ps, qs), bp + bq
 
 
 def path_length(traj) -> jnp.ndarray:
