@@ -20,7 +20,7 @@ def test_markdown_and_csv_layout():
     md = to_markdown(ours)
     lines = [l for l in md.splitlines() if l.startswith("|")]
     assert len(lines) == 2 + 20  # header, rule, every paper row
-    assert "| Scenario 1 (outdoor crosswalk, pedestrians) | DWA (†) | 70 | 80 | 1.100 | 1.043 | 0.900 | 1.677 | 1 x 10 |" in md
+    assert "| Scenario 1 (outdoor crosswalk, pedestrians) | DWA (†) | 70 | 80 | 1.100 | 1.043 | 0.900 | – | 1.677 | 1 x 10 |" in md
     assert "| HER + IQL (†) | not run | 50 |" in md
     table = list(csv.DictReader(io.StringIO(to_csv(ours))))
     assert len(table) == 20  # no per-seed figures given: the `all` row alone
@@ -84,3 +84,51 @@ def test_ladder_block_beneath_the_papers_rows_never_mixed():
                     ("scenario2", "bc", "0"), ("scenario2", "bc", "1"), ("scenario2", "bc", "all")]
     assert all(r["paper_success_pct"] == "" for r in table[first_diag:])
     assert [float(r["success_pct"]) for r in table[first_diag:first_diag + 3]] == [75.0, 0.0, 37.5]
+
+
+def test_continuous_frechet_column_beside_the_discrete_one():
+    from halo_jax.benchmark.table import CSV_FIELDS
+
+    fr = np.array([[1.0, 2.0, 3.0, 4.0]])
+    cont = np.array([[0.5, 1.5, 2.5, 3.5]])
+    cell = cell_from_trials(np.ones((1, 4), bool), np.ones((1, 4)), fr, cont)
+    assert cell.frechet == 2.5 and cell.frechet_cont == 2.0 and cell.per_seed_frechet_cont == (2.0,)
+    lo, hi = cell.frechet_cont_ci
+    assert 0.5 <= lo < 2.0 < hi <= 3.5
+    row = next(l for l in to_markdown({"scenario1": {"dwa": cell}}).splitlines() if "DWA (†)" in l)
+    # discrete, then continuous, then the paper's (continuous by its definition)
+    assert f"| 2.500 [{cell.frechet_ci[0]:.3f}, {cell.frechet_ci[1]:.3f}] | 2.000 [{lo:.3f}, {hi:.3f}] | 1.677 |" in row
+    rows = list(csv.DictReader(io.StringIO(to_csv({"scenario1": {"dwa": cell}}, robot="husky"))))
+    mine = [r for r in rows if r["method"] == "dwa" and r["scenario"] == "scenario1"]
+    assert [float(r["frechet_cont_m"]) for r in mine] == [2.0, 2.0] and float(mine[-1]["frechet_cont_low"]) == lo
+    assert {r["robot"] for r in rows} == {"husky"} and CSV_FIELDS[0] == "robot"
+    # No continuous distances given: the column says so ("–", empty in the CSV).
+    bare = cell_from_trials(np.ones(4, bool), np.ones(4), np.ones(4))
+    assert np.isnan(bare.frechet_cont) and bare.frechet_cont_ci is None
+    row = next(l for l in to_csv({"scenario1": {"dwa": bare}}).splitlines() if l.startswith(",scenario1,dwa,all"))
+    assert row.endswith(",,,")
+    try:
+        cell_from_trials(np.ones(4, bool), np.ones(4), np.ones(4), np.ones(3))
+    except ValueError as err:
+        assert "continuous Frechet" in str(err)
+    else:
+        raise AssertionError("a mis-shaped continuous column was accepted")
+
+
+def test_two_robot_tables_headline_first_with_robot_column():
+    from halo_jax.benchmark.table import tables_csv, tables_markdown
+
+    husky = {"scenario1": {"dwa": MethodResult(40.0, 1.2, 2.0, 10, frechet_cont=1.9)}}
+    jackal = {"scenario1": {"dwa": MethodResult(70.0, 1.1, 0.9, 10, frechet_cont=0.8)}}
+    md = tables_markdown({"husky": husky, "jackal": jackal}, train_robot="jackal", frechet_err_m=0.1)
+    h, j = md.index("Headline: trained on Jackal drives, driven by the Clearpath Husky"), \
+        md.index("Evaluated on the training robot: Clearpath Jackal")
+    assert h < j and md.count("| Scenario | Method |") == 2
+    assert md.index("| 40 | 80 | 1.200 | 1.043 | 2.000 | 1.900 | 1.677 |") < j < md.index("| 70 | 80 |")
+    # The reference-path note: ours vs the expert, the paper's vs a teleoperator; the bound.
+    assert "privileged expert's path" in md and "teleoperator" in md and "within 0.1 m" in md
+    rows = list(csv.DictReader(io.StringIO(tables_csv({"husky": husky, "jackal": jackal}))))
+    assert len(rows) == 2 * 20 and [r["robot"] for r in rows] == ["husky"] * 20 + ["jackal"] * 20
+    dwa = [(r["robot"], float(r["success_pct"]), float(r["frechet_cont_m"])) for r in rows
+           if r["method"] == "dwa" and r["scenario"] == "scenario1"]
+    assert dwa == [("husky", 40.0, 1.9), ("jackal", 70.0, 0.8)]
