@@ -9,12 +9,14 @@ same table bit for bit while skipping the finished stages.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import shutil
 import subprocess
 import sys
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -110,6 +112,47 @@ def test_trial_metrics_against_hand_values():
     np.testing.assert_allclose(m["frechet"], [0.0, 2.0, 5.0], atol=1e-5)
 
 
+def test_trial_metrics_continuous_frechet_against_the_exact_one():
+    from halo_jax.metrics import continuous_frechet
+
+    t = np.linspace(0.0, 1.0, 41)
+    expert = np.stack([10 * t, 0 * t], -1)                            # 10 m straight
+    detour = np.stack([10 * t, 2.0 * np.sin(np.pi * t)], -1)          # the peak (5, 2) is 2 m from it
+    stopped = np.concatenate([expert[:21], np.repeat(expert[20:21], 20, 0)])  # stops at 5 m
+    zigzag = expert + np.stack([0 * t, 0.3 * (np.arange(41) % 2)], -1)
+    paths = np.stack([expert, detour, stopped, zigzag]).astype(np.float32)
+    run = {"path": paths, "reached": np.ones(4, bool), "collided": np.zeros(4, bool)}
+    ex = {"path": np.repeat(expert[None], 4, 0).astype(np.float32)}
+    m = E.trial_metrics(run, ex, frechet_tol=0.05)
+    exact = [continuous_frechet(p, expert.astype(np.float32)) for p in paths]
+    np.testing.assert_allclose(exact[:3], [0.0, 2.0, 5.0], atol=1e-5)   # hand values
+    assert np.all(m["frechet_cont_err"] <= 0.1 + 1e-12)
+    assert np.all(np.abs(m["frechet_cont"] - exact) <= m["frechet_cont_err"] + 1e-9)
+    # The zigzag's vertex coupling pays its 0.3 m teeth; continuously they are 0.3 m too, but
+    # the discrete distance is never below the continuous one.
+    assert np.all(m["frechet"] >= np.asarray(exact) - 1e-5)
+    # Without a tolerance the metrics are the discrete ones alone, as before.
+    assert "frechet_cont" not in E.trial_metrics(run, ex)
+
+
+def test_trial_worlds_free_for_every_robot_given():
+    import dataclasses
+
+    from halo_jax.robots import RobotConfig
+    from halo_jax.sim.dynamics import in_collision
+
+    ev = dataclasses.replace(get_preset("tiny").eval, trials=3)
+    both = (RobotConfig.husky(), RobotConfig.jackal())
+    w = E.trial_worlds("eval_glass_hallway", ev, robot=both)
+    for i in range(3):
+        wi = jax.tree.map(lambda x: x[i], w)
+        for r in both:
+            assert not bool(in_collision(wi.start, wi, r, margin_m=0.1)), (i, r.name)
+    # The Jackal alone gets the same layouts and pedestrians (only a start may jitter less).
+    j = E.trial_worlds("eval_glass_hallway", ev, robot=RobotConfig.jackal())
+    np.testing.assert_array_equal(np.asarray(w.box_center), np.asarray(j.box_center))
+
+
 def test_summarise_makes_table_cells():
     metrics = {"dwa": {"success": np.array([1, 0, 1, 1], bool), "norm_length": np.array([1.0, 0.5, 2.0, 1.0]),
                        "frechet": np.array([0.0, 1.0, 2.0, 4.0])}}
@@ -133,6 +176,43 @@ def test_summarise_over_seeds():
     assert [tuple(p) for p in c.per_seed] == [(100.0, 1.5, 3.0), (50.0, 2.5, 5.0)]
     assert 0.0 <= c.success_ci[0] <= 75.0 <= c.success_ci[1] <= 100.0
     assert c.norm_length_ci[0] <= 2.0 <= c.norm_length_ci[1]
+
+
+def test_reward_stage_runs_both_stages_when_the_preset_says_so(tmp_path, train_data):
+    """A tiny two-stage reward stage on two synthetic answered episodes: stage 1, the restart
+    from its best parameters at a tenth of the rate, the curves of both, and the bundle."""
+    from halo_jax.benchmark.pipeline import BenchmarkContext, stage_reward
+    from halo_jax.benchmark.presets import RewardRestart
+    from halo_jax.export import read_reward_bundle
+    from halo_jax.nn.reward_model import RewardModelConfig
+    from halo_jax.reward.dataset import DatasetConfig
+    from halo_jax.reward.train import RewardTrainConfig
+
+    assert get_preset("paper").reward_restart is not None and get_preset("demo").reward_restart is None
+    model = RewardModelConfig(d_model=8, num_heads=2, num_layers=1, mlp_dim=16)
+    cfg = RewardTrainConfig(model=model, data=DatasetConfig(val_fraction=0.5), batch_size=2, epochs=2,
+                            warmup_epochs=1, t0_epochs=1, checkpoint_every=100, eval_batch_size=4, plot_every=1,
+                            learning_rate=3e-3)
+    p = dataclasses.replace(get_preset("tiny"), reward=cfg, seeds=1, image_px=224, resize_px=256,
+                            reward_restart=RewardRestart(lr_scale=0.1, epochs=2, patience_epochs=2))
+    eps = [train_data.make_episode(tmp_path / "episodes", f"e{i}", t=5, seed=20 + i) for i in range(2)]
+    (tmp_path / "episodes" / "index.json").write_text(json.dumps({"episodes": [{"episode": e.name} for e in eps]}))
+    fast = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", True)  # tiny programs: compile, barely run
+    try:
+        info = stage_reward(BenchmarkContext(out=tmp_path, preset=p, progress=False))
+    finally:
+        jax.config.update("jax_disable_most_optimizations", fast)
+    seed = info["seeds"][0]
+    assert seed["stages"] == 2 and seed["stage1_epochs"] == 2 and seed["stage2_epochs"] == 2
+    assert seed["epochs_run"] == 4 and seed["best_val_loss"] <= seed["stage1_best_val_loss"]
+    run = tmp_path / "reward" / "seed0"
+    s2 = json.loads((run / "stage2" / "config.json").read_text())["config"]
+    assert s2["init_from"].endswith("seed0/stage1")  # stage 1 of the same seed (built in reward.partial)
+    assert s2["learning_rate"] == pytest.approx(3e-4) and s2["warmup_epochs"] == 0
+    assert (run / "curves.png").stat().st_size > 1000  # both stages in one figure
+    b = read_reward_bundle(tmp_path / "bundles" / "reward_seed0.msgpack")
+    assert b["meta"]["stages"] == 2
 
 
 # ----------------------------------------------------------------------------- the whole tiny pipeline
@@ -191,7 +271,9 @@ def test_table_structure(tiny_run):
     out, _, _ = tiny_run
     md = (out / "table.md").read_text()
     assert md.count("\n| ") >= 20
-    every = list(csv.DictReader(io.StringIO((out / "table.csv").read_text())))
+    both = list(csv.DictReader(io.StringIO((out / "table.csv").read_text())))
+    every = [r for r in both if r["robot"] == "husky"]  # the headline table; the Jackal's follows
+    assert [r["robot"] for r in both] == ["husky"] * len(every) + ["jackal"] * len(every)
     paper_rows = [r for r in every if r["seed"] == "all" and r["block"] == "paper"]
     expected = [(s, m) for s in SCENARIOS for m in METHODS if m in OURS or m in PAPER_TABLE1[s]]
     assert [(r["scenario"], r["method"]) for r in paper_rows] == expected
@@ -233,6 +315,52 @@ def test_table_structure(tiny_run):
             assert z[f"{m}/path"].shape[:2] == (s, 3 * 2) and z[f"{m}/metric/success"].shape == (s, 3 * 2)
         # The seeds' policies differ, so they drive differently in the same trials.
         assert not np.array_equal(z["halo_iql/path"][0], z["halo_iql/path"][1])
+
+
+def test_headline_is_the_husky_with_the_jackal_table_beside_it(tiny_run):
+    """Trained on Jackal drives, driven by the Husky (its camera, limits and footprint), and the
+    same-robot table in the same trial worlds; both in results.json, table.md and table.csv."""
+    from halo_jax.export import read_reward_bundle
+    from halo_jax.robots import RobotConfig
+
+    out, _, _ = tiny_run
+    res = json.loads((out / "eval" / "results.json").read_text())
+    assert res["robots"] == ["husky", "jackal"] and res["train_robot"] == "jackal"
+    assert res["table"] == res["tables"]["husky"] and set(res["tables"]) == {"husky", "jackal"}
+    md = (out / "table.md").read_text()
+    h = md.index("Headline: trained on Jackal drives, driven by the Clearpath Husky")
+    assert h < md.index("Evaluated on the training robot: Clearpath Jackal") < md.index("Reference paths")
+    assert md.count("| Scenario | Method |") == 2 and "teleoperator" in md
+    # Cameras: the Jackal drives with the bundle's own camera; the Husky renders its D435i in the
+    # bundle's encoder view (same crop size) and HALO + DWA's masks use that rendering camera.
+    trained = read_reward_bundle(out / "bundles" / "reward.msgpack")["camera"]
+    cams = res["cameras"]
+    assert cams["jackal"]["render_camera"] == cams["jackal"]["mask_camera"] == dataclasses.asdict(trained)
+    hus = cams["husky"]["render_camera"]
+    assert hus == cams["husky"]["mask_camera"] and hus != dataclasses.asdict(trained)
+    assert (hus["width"], hus["height"]) == (trained.width, trained.height)
+    # Limits: no Husky step is faster than its 1.0 m/s; the Jackal's 2.0 m/s expert is.
+    dt = get_preset("tiny").eval.dt
+    with np.load(out / "eval" / "trials.npz") as zh, np.load(out / "eval" / "trials_jackal.npz") as zj:
+        for m in ("expert", "dwa", "halo_dwa", "halo_iql"):
+            step = np.hypot(*np.moveaxis(np.diff(zh[f"{m}/path"], axis=-2), -1, 0))
+            assert step.max() <= RobotConfig.husky().v_max * dt + 1e-4, m
+            assert zh[f"{m}/path"].shape == zj[f"{m}/path"].shape
+        # DWA's window is each robot's own (the Husky's 1.0 m/s, the Jackal's 2.0): they drive apart.
+        assert not np.array_equal(zh["dwa/path"], zj["dwa/path"])
+        # Same trial worlds: every robot starts every trial at the same pose.
+        np.testing.assert_array_equal(zh["expert/path"][:, :, 0], zj["expert/path"][:, :, 0])
+        # The continuous Frechet column: the expert's own is 0; each trial within its bound
+        # below the discrete one at most.
+        for z in (zh, zj):
+            np.testing.assert_allclose(z["expert/metric/frechet_cont"], 0.0, atol=1e-5)
+            for m in OURS:
+                assert np.all(z[f"{m}/metric/frechet_cont"] <= z[f"{m}/metric/frechet"]
+                              + z[f"{m}/metric/frechet_cont_err"] + 1e-4), m
+    rows = [r for r in csv.DictReader(io.StringIO((out / "table.csv").read_text())) if r["seed"] == "all"
+            and r["method"] in OURS]
+    assert rows and all(r["frechet_cont_m"] != "" and float(r["frechet_cont_low"]) <= float(r["frechet_cont_m"])
+                        <= float(r["frechet_cont_high"]) for r in rows)
 
 
 def test_learned_methods_use_their_bundles(tiny_run):

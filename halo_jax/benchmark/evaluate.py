@@ -17,7 +17,8 @@ Methods (keys of `halo_jax.benchmark.table`):
               candidate: camera + goal, no LiDAR.
 
 Learned methods see only the camera image, encoded in the loop by the same encoder as the
-training features (rendered directly in the encoder's view, `BenchmarkPreset.encoder_camera`),
+training features (rendered directly in the encoder's view: `BenchmarkPreset.encoder_camera` on
+the training robot, the driving robot's camera at that crop on another, `robot_cameras`),
 and the goal in the robot frame (distance, bearing). No policy but the expert reads the
 `privileged` world (and the diagnostic `oracle_dwa`, which says so). All trials of all scenarios
 of one method are one jitted, vmapped program (`halo_jax.sim.loop.run_trials`); a method trained
@@ -25,9 +26,18 @@ for several seeds runs every seed x every trial in one program too (`run_seeds`)
 parameters are a vmapped ARGUMENT of a policy factory, so one compilation serves every seed, and
 every learned policy of the same network shares it.
 
+Evaluation robots (`EvalConfig.robots`): every bundle is trained on the Jackal's drives; the
+headline evaluation drives them on the Husky (the paper's deployment robot) and a second one on
+the Jackal (the same robot as training), in the very same trial worlds. On a robot other than
+the training one (`halo_jax.robot.transfer.deployment_view`), the closed loop renders that
+robot's camera in the bundles' encoder view, HALO + DWA's trajectory masks are drawn on that
+rendering camera, and DWA, the expert and the simulator use that robot's limits and footprint.
+
 Metrics per trial: success (goal reached without collision within the time limit),
-normalised trajectory length L / L_expert and discrete Frechet distance to the expert's path
-(`halo_jax.metrics`); the table reports the success rate and the means over all trials.
+normalised trajectory length L / L_expert, the discrete Frechet distance to the expert's path
+and the continuous one (the paper's definition, to within a proven bound:
+`halo_jax.metrics.continuous_frechet_bounded`); the table reports the success rate and the
+means over all trials.
 """
 
 from __future__ import annotations
@@ -42,18 +52,23 @@ import numpy as np
 
 from halo_jax.robots import RobotConfig
 
-__all__ = ["trial_worlds", "evaluation_worlds", "sim_config", "make_policy", "run_method", "trial_record",
+__all__ = ["trial_worlds", "evaluation_worlds", "robot_cameras", "simplified_paths", "sim_config", "make_policy", "run_method", "trial_record",
            "trial_metrics", "learned_policy_factory", "halo_dwa_factory", "oracle_dwa_policy", "run_seeds",
            "seed_records", "summarise", "polar_goal", "EvalResult"]
 
 
-def trial_worlds(scenario: str, config, *, robot: RobotConfig = RobotConfig.jackal()):
+def _robots(robot) -> tuple[RobotConfig, ...]:
+    return (robot,) if isinstance(robot, RobotConfig) else tuple(robot)
+
+
+def trial_worlds(scenario: str, config, *, robot: RobotConfig | tuple = RobotConfig.jackal()):
     """The `config.trials` trial worlds of one scenario, stacked (leading axis = trials).
 
     Trial i is laid out as `make_world(scenario, config.world_seeds[i % len(config.world_seeds)])`
     and draws (seeded NumPy, host) a start-pose jitter and a jitter of every pedestrian's start position and preferred speed. A
     start that would collide is jittered less (down to none); pedestrians placed within 2 m of
-    the start are moved 3 m on along their way.
+    the start are moved 3 m on along their way. `robot` may be several robots: a start is then
+    kept only if it is free for every one of them, so all of them drive the same trial worlds.
     """
     from halo_jax.sim.dynamics import in_collision
     from halo_jax.sim.families import make_world
@@ -70,7 +85,8 @@ def trial_worlds(scenario: str, config, *, robot: RobotConfig = RobotConfig.jack
             d = rng.uniform(-1.0, 1.0, size=3) * np.array([config.start_jitter_m, config.start_jitter_m,
                                                             config.start_jitter_rad]) * scale
             cand = start0 + d
-            if not bool(in_collision(jnp.asarray(cand, jnp.float32), base, robot, margin_m=0.1)):
+            if not any(bool(in_collision(jnp.asarray(cand, jnp.float32), base, r, margin_m=0.1))
+                       for r in _robots(robot)):
                 start = cand
                 break
         pos = np.asarray(base.ped_pos, np.float64).copy()
@@ -91,12 +107,24 @@ def trial_worlds(scenario: str, config, *, robot: RobotConfig = RobotConfig.jack
     return stack_worlds(out)
 
 
-def evaluation_worlds(config, robot: RobotConfig = RobotConfig.jackal()):
-    """All scenarios' trial worlds stacked in scenario-major order: (S * trials, ...)."""
+def evaluation_worlds(config, robot: RobotConfig | tuple = RobotConfig.jackal()):
+    """All scenarios' trial worlds stacked in scenario-major order: (S * trials, ...); `robot`
+    one robot or all the evaluation's robots (`trial_worlds`)."""
     from halo_jax.sim.world import stack_worlds, unstack_world
 
     per = [trial_worlds(s, config, robot=robot) for s in config.scenarios]
     return stack_worlds([unstack_world(w, i) for w in per for i in range(config.trials)])
+
+
+def robot_cameras(robot: RobotConfig, train_camera, resize_short: int | None = None):
+    """(render camera, mask camera) of bundles whose features were computed on `train_camera`,
+    driven by `robot` (`halo_jax.robot.transfer.deployment_view`): `robot`'s camera in the
+    bundles' encoder view, and the trajectory masks drawn on that same rendering camera. For
+    the training robot both are `train_camera` itself."""
+    from halo_jax.robot.transfer import deployment_view
+
+    view = deployment_view(robot, train_camera, resize_short=resize_short)
+    return view.render_camera, view.mask_camera
 
 
 def sim_config(config, robot: RobotConfig, camera):
@@ -298,11 +326,33 @@ def _pair_metrics(path, expert_path):
             jax.vmap(discrete_frechet)(path, expert_path))
 
 
-def trial_metrics(run: dict, expert: dict) -> dict:
-    """Per-trial success, normalised length and Frechet distance vs the expert of the same trial."""
+def simplified_paths(paths, tol: float) -> list:
+    """`halo_jax.metrics.simplify_polyline` of each (T, 2) path of `paths` (N, T, 2): [(q, bound)]."""
+    from halo_jax.metrics import simplify_polyline
+
+    return [simplify_polyline(p, tol) for p in np.asarray(paths, np.float64)]
+
+
+def trial_metrics(run: dict, expert: dict, *, frechet_tol: float | None = None, expert_simple=None) -> dict:
+    """Per-trial success, normalised length and Frechet distances vs the expert of the same trial.
+
+    With `frechet_tol` (m) also "frechet_cont", the continuous Frechet distance of each trial,
+    and "frechet_cont_err", its proven error bound (<= 2 frechet_tol): both paths are
+    simplified within `frechet_tol` (`halo_jax.metrics.continuous_frechet_bounded`).
+    `expert_simple`: `simplified_paths(expert["path"], frechet_tol)`, passed to simplify the
+    reference once for every method.
+    """
+    from halo_jax.metrics import continuous_frechet
+
     norm, fr = _pair_metrics(jnp.asarray(run["path"]), jnp.asarray(expert["path"]))
     success = np.asarray(run["reached"]) & ~np.asarray(run["collided"])
-    return {"success": success, "norm_length": np.asarray(norm, np.float64), "frechet": np.asarray(fr, np.float64)}
+    out = {"success": success, "norm_length": np.asarray(norm, np.float64), "frechet": np.asarray(fr, np.float64)}
+    if frechet_tol is not None:
+        ref = expert_simple if expert_simple is not None else simplified_paths(expert["path"], frechet_tol)
+        mine = simplified_paths(run["path"], frechet_tol)
+        out["frechet_cont"] = np.array([continuous_frechet(a, b) for (a, _), (b, _) in zip(mine, ref)], np.float64)
+        out["frechet_cont_err"] = np.array([ea + eb for (_, ea), (_, eb) in zip(mine, ref)], np.float64)
+    return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -311,7 +361,7 @@ class EvalResult:
 
     scenarios: tuple[str, ...]
     trials: int
-    metrics: dict  # method -> {"success", "norm_length", "frechet"} arrays (S * trials,)
+    metrics: dict  # method -> {"success", "norm_length", "frechet"[, "frechet_cont"]} arrays (S * trials,)
 
     def table(self) -> dict:
         from halo_jax.benchmark.table import SCENARIOS
@@ -334,7 +384,9 @@ def summarise(metrics: dict, scenarios, trials: int, table_keys) -> dict:
         for method, m in metrics.items():
             if method == "expert":
                 continue
+            cont = m.get("frechet_cont")
             cells[method] = cell_from_trials(*(np.atleast_2d(np.asarray(m[k]))[:, sl]
-                                               for k in ("success", "norm_length", "frechet")))
+                                               for k in ("success", "norm_length", "frechet")),
+                                             None if cont is None else np.atleast_2d(np.asarray(cont))[:, sl])
         out[key] = cells
     return out

@@ -8,7 +8,8 @@
     reward     train the reward model (`halo_jax.reward.train.fit_reward`) and export its bundle
     relabel    transitions with hindsight goals, relabelled with the HALO and the HER reward
     policy_*   IQL and TD3-BC on each reward (`halo_jax.rl.train.fit_policy`), exported as bundles
-    evaluate   closed loop in the three unseen scenarios (`halo_jax.benchmark.evaluate`)
+    evaluate   closed loop in the three unseen scenarios, driven by the Husky (headline) and by
+               the training robot, the Jackal (`halo_jax.benchmark.evaluate`)
     report     table.md / table.csv, plots, heat-maps, curves, summary (`halo_jax.benchmark.report`)
 
 Each stage writes its outputs atomically (into `<name>.partial`, then `os.replace`) and then a
@@ -331,21 +332,35 @@ def stage_reward(ctx: BenchmarkContext) -> dict:
     """Train the reward model once per seed on the oracle's answers and export each bundle."""
     from halo_jax.export import export_reward
     from halo_jax.reward.dataset import load_preference_dataset
-    from halo_jax.reward.train import fit_reward
+    from halo_jax.reward.train import fit_reward, fit_reward_two_stage, restart_config
 
     p = ctx.preset
     cfg = p.reward
     ds = load_preference_dataset(_episode_dirs(ctx), cfg.model, cfg.data)
     per_seed = []
+    restart = getattr(p, "reward_restart", None)
     # One model per seed: its own initialisation and batch order (the key), the same split.
     # Sequential, not vmapped: `fit_reward` is a host loop with early stopping per run.
     with _atomic_dir(ctx.path("reward")) as tmp:
         for i, seed in enumerate(p.seed_list):
             sub = tmp / f"seed{seed}"
-            out = fit_reward(cfg, ds, sub, key=_key(seed, 10), progress=ctx.progress)
+            if restart is None:
+                out = fit_reward(cfg, ds, sub, key=_key(seed, 10), progress=ctx.progress)
+                stages = {}
+            else:
+                # The appendix's two stages: sub/stage1, then the restart from its best
+                # parameters in sub/stage2; sub/curves.png draws both.
+                cfg2 = restart_config(cfg, sub / "stage1", lr_scale=restart.lr_scale, epochs=restart.epochs,
+                                      patience_epochs=restart.patience_epochs)
+                out = fit_reward_two_stage(cfg, cfg2, ds, sub, key=_key(seed, 10), progress=ctx.progress)
+                s1 = out["stage1"]["state"]
+                stages = {"stages": 2, "stage1_epochs": len(out["stage1"]["history"]),
+                          "stage1_best_val_loss": float(s1.best_val),
+                          "stage2_epochs": len(out["stage2"]["history"])}
             state, hist = out["state"], out["history"]
             meta = {"source": "halo-jax benchmark", "preset": p.name, "seed": seed, "epochs_run": len(hist),
-                    "best_epoch": int(state.best_epoch), "best_val_loss": float(state.best_val), **_reward_metrics(hist)}
+                    "best_epoch": int(state.best_epoch), "best_val_loss": float(state.best_val), **stages,
+                    **_reward_metrics(hist)}
             export_reward(sub / "reward.msgpack", state.best_params, cfg.model, camera=p.encoder_camera,
                           grid=cfg.data.grid, meta=meta)
             _write_json(sub / "summary.json", {"dataset": ds.summary(), **meta, "last": hist[-1] if hist else None})
@@ -510,30 +525,32 @@ def _stacked_params(paths, read):
     return jax.tree.map(lambda *x: np.stack([np.asarray(v) for v in x]), *trees)
 
 
-def stage_evaluate(ctx: BenchmarkContext) -> dict:
-    """Closed loop: every method, every seed and the expert in the same randomised trials of every scenario."""
+def _evaluate_on(ctx: BenchmarkContext, robot_name: str, worlds, encoder, key, methods, seeds) -> dict:
+    """Every method (and the expert) driven by `robot_name` in `worlds`: {method: [record per seed]}.
+
+    The bundles are the training robot's; on another robot the closed loop renders that robot's
+    camera in the bundles' encoder view and HALO + DWA draws its masks on that rendering camera
+    (`evaluate.robot_cameras`); DWA, the expert and the simulator use that robot's limits and
+    footprint."""
     from halo_jax.benchmark import evaluate as E
     from halo_jax.export import read_policy_bundle, read_reward_bundle
+    from halo_jax.robots import RobotConfig
     from halo_jax.sim.expert import run_expert
-    from halo_jax.sim.world import save_world
 
     p = ctx.preset
     ev = p.eval
-    robot = p.robot_config
-    worlds = E.evaluation_worlds(ev, robot)
+    robot = RobotConfig.preset(robot_name)
     n = int(worlds.start.shape[0])
-    encoder = make_encoder(p, ctx.weights)
-    methods = ("expert",) + tuple(ev.methods) + tuple(p.ladder)
-    seeds = p.seed_list
-    runs, metrics = {}, {}
-    key = _key(ev.seed, 20)
-    cam_cfg = E.sim_config(ev, robot, p.encoder_camera)
+    rb = read_reward_bundle(ctx.path("bundles", "reward.msgpack"))
+    render_cam, mask_cam = E.robot_cameras(robot, rb["camera"], resize_short=rb["model"].resize_short)
+    runs = {}
+    cam_cfg = E.sim_config(ev, robot, render_cam)
     lidar_cfg = E.sim_config(ev, robot, None)
     # One factory for every learned policy (same network): one compiled loop serves them all.
     learned = E.learned_policy_factory(p.networks, encoder)
-    rb = read_reward_bundle(ctx.path("bundles", "reward.msgpack"))
-    halo_dwa = E.halo_dwa_factory(rb["model"], rb["camera"], robot=robot, dwa_config=p.dwa, encoder=encoder)
-    with ctx.bar(f"evaluate: methods ({n} trials x {len(seeds)} seeds each)", len(methods), "methods") as advance:
+    halo_dwa = E.halo_dwa_factory(rb["model"], mask_cam, robot=robot, dwa_config=p.dwa, encoder=encoder)
+    with ctx.bar(f"evaluate on {robot_name}: methods ({n} trials x {len(seeds)} seeds each)", len(methods),
+                 "methods") as advance:
         for m in methods:
             t0 = time.perf_counter()
             if m == "expert":
@@ -558,31 +575,84 @@ def stage_evaluate(ctx: BenchmarkContext) -> dict:
             for r in runs[m]:
                 r["wall_s"] = wall
             advance()
-    ref = runs["expert"][0]
-    for m in methods:
-        per = [E.trial_metrics(r, ref) for r in runs[m]]
-        metrics[m] = {k: np.stack([x[k] for x in per]) for k in per[0]}  # (seeds, trials)
-    result = E.EvalResult(scenarios=tuple(ev.scenarios), trials=ev.trials, metrics=metrics)
-    table = result.table()
+    return {"runs": runs, "render_camera": dataclasses.asdict(render_cam), "mask_camera": dataclasses.asdict(mask_cam),
+            "robot": dataclasses.asdict(robot)}
+
+
+def stage_evaluate(ctx: BenchmarkContext) -> dict:
+    """Closed loop: every method, seed and the expert in the same trials, on every evaluation robot.
+
+    The same randomised trials of every scenario for every robot; the headline robot's first."""
+    from halo_jax.benchmark import evaluate as E
+    from halo_jax.robots import RobotConfig
+    from halo_jax.sim.world import save_world
+
+    p = ctx.preset
+    ev = p.eval
+    robots = tuple(ev.robots)
+    # One set of trial worlds for every robot: a start jitter is kept only if it is free for all.
+    worlds = E.evaluation_worlds(ev, tuple(RobotConfig.preset(r) for r in robots))
+    n = int(worlds.start.shape[0])
+    encoder = make_encoder(p, ctx.weights)
+    methods = ("expert",) + tuple(ev.methods) + tuple(p.ladder)
+    seeds = p.seed_list
+    key = _key(ev.seed, 20)
+    # The headline robot drives every seed; the others the first `other_robot_seeds` (all: None).
+    n_other = len(seeds) if ev.other_robot_seeds is None else min(ev.other_robot_seeds, len(seeds))
+    robot_seeds = {r: seeds if i == 0 else seeds[:n_other] for i, r in enumerate(robots)}
+    per_robot = {r: _evaluate_on(ctx, r, worlds, encoder, key, methods, robot_seeds[r]) for r in robots}
+    tables, metrics_by, cont_wall = {}, {}, {}
+    for r in robots:
+        runs = per_robot[r]["runs"]
+        ref = runs["expert"][0]
+        t0 = time.perf_counter()
+        ref_simple = E.simplified_paths(ref["path"], ev.frechet_tol_m)  # the reference, simplified once
+        metrics = {}
+        for m in methods:
+            per = [E.trial_metrics(x, ref, frechet_tol=ev.frechet_tol_m, expert_simple=ref_simple) for x in runs[m]]
+            metrics[m] = {k: np.stack([x[k] for x in per]) for k in per[0]}  # (seeds, trials)
+        cont_wall[r] = time.perf_counter() - t0
+        metrics_by[r] = metrics
+        tables[r] = E.EvalResult(scenarios=tuple(ev.scenarios), trials=ev.trials, metrics=metrics).table()
+    head = robots[0]
+
+    def expert_pct(r):
+        su = metrics_by[r]["expert"]["success"][0]
+        return [float(100 * np.mean(su[i * ev.trials:(i + 1) * ev.trials])) for i in range(len(ev.scenarios))]
+
+    def cells(table):
+        return {s: {m: dataclasses.asdict(c) for m, c in cs.items()} for s, cs in table.items()}
+
     with _atomic_dir(ctx.path("eval")) as tmp:
         save_world(tmp / "worlds.npz", worlds)
-        arrays = {}
-        for m in methods:
-            for k in ("path", "reached", "collided", "steps"):
-                arrays[f"{m}/{k}"] = np.stack([r[k] for r in runs[m]])  # (seeds, trials, ...)
-            for k, v in metrics[m].items():
-                arrays[f"{m}/metric/{k}"] = v
-        with open(tmp / "trials.npz", "wb") as fh:
-            np.savez(fh, **arrays)
-        cells = {s: {m: dataclasses.asdict(r) for m, r in c.items()} for s, c in table.items()}
+        for r in robots:
+            arrays = {}
+            for m in methods:
+                for k in ("path", "reached", "collided", "steps"):
+                    arrays[f"{m}/{k}"] = np.stack([x[k] for x in per_robot[r]["runs"][m]])  # (seeds, trials, ...)
+                for k, v in metrics_by[r][m].items():
+                    arrays[f"{m}/metric/{k}"] = v
+            # trials.npz: the headline robot's; trials_<robot>.npz: every other robot's.
+            with open(tmp / ("trials.npz" if r == head else f"trials_{r}.npz"), "wb") as fh:
+                np.savez(fh, **arrays)
         _write_json(tmp / "results.json", {
             "scenarios": list(ev.scenarios), "trials": ev.trials, "methods": list(methods),
-            "paper_methods": list(ev.methods), "ladder": list(p.ladder), "seeds": list(seeds), "table": cells,
-            "expert_success_pct": [float(100 * np.mean(metrics["expert"]["success"][0, i * ev.trials:(i + 1) * ev.trials]))
-                                   for i in range(len(ev.scenarios))],
-            "wall_s": {m: runs[m][0]["wall_s"] for m in methods}})
-    return {"trials": n, "seeds": list(seeds), "methods": list(methods),
-            "wall_s": {m: round(runs[m][0]["wall_s"], 2) for m in methods}}
+            "paper_methods": list(ev.methods), "ladder": list(p.ladder), "seeds": list(seeds),
+            "robots": list(robots), "robot_seeds": {r: list(v) for r, v in robot_seeds.items()},
+            "train_robot": p.robot, "table": cells(tables[head]),
+            "tables": {r: cells(tables[r]) for r in robots},
+            "frechet_tol_m": ev.frechet_tol_m,
+            "frechet_cont_max_err_m": {r: float(max(np.max(metrics_by[r][m]["frechet_cont_err"]) for m in methods))
+                                       for r in robots},
+            "cameras": {r: {k: per_robot[r][k] for k in ("render_camera", "mask_camera")} for r in robots},
+            "expert_success_pct": expert_pct(head),
+            "expert_success_pct_by_robot": {r: expert_pct(r) for r in robots},
+            "wall_s": {m: per_robot[head]["runs"][m][0]["wall_s"] for m in methods},
+            "wall_s_by_robot": {r: {m: per_robot[r]["runs"][m][0]["wall_s"] for m in methods} for r in robots},
+            "frechet_cont_wall_s": cont_wall})
+    return {"trials": n, "seeds": list(seeds), "methods": list(methods), "robots": list(robots),
+            "wall_s": {r: {m: round(per_robot[r]["runs"][m][0]["wall_s"], 2) for m in methods} for r in robots},
+            "frechet_cont_wall_s": {r: round(v, 2) for r, v in cont_wall.items()}}
 
 
 def stage_report(ctx: BenchmarkContext) -> dict:

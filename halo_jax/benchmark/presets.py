@@ -40,7 +40,7 @@ from halo_jax.rl.transitions import TransitionConfig
 from halo_jax.rl.train import PolicyTrainConfig
 from halo_jax.robots import RobotConfig
 
-__all__ = ["DriveConfig", "EvalConfig", "BenchmarkPreset", "PRESETS", "get_preset", "preset_names"]
+__all__ = ["DriveConfig", "EvalConfig", "RewardRestart", "BenchmarkPreset", "PRESETS", "get_preset", "preset_names"]
 
 METHODS = ("dwa", "her_td3bc", "her_iql", "halo_td3bc", "halo_iql", "halo_dwa")
 # The diagnostic ladder (`halo_jax.benchmark.table.LADDER`): rows beneath the paper's methods.
@@ -94,6 +94,16 @@ class EvalConfig:
       ped_speed_jitter: pedestrian preferred-speed factor in 1 +- this (ours).
       goal_radius_m: arrival radius (m; ours: 0.5).
       methods: methods evaluated (keys of `halo_jax.benchmark.table.METHODS`).
+      robots: the robots that drive every method (`halo_jax.robots.RobotConfig` preset names),
+        the headline table's first. Default: the Husky with its D435i (the paper's deployment
+        robot, never in the training data), then the training robot (the Jackal) for the
+        same-robot table. All of them drive the same trial worlds (`evaluate.trial_worlds`).
+      other_robot_seeds: training seeds driven by every robot after the headline one (the first
+        k of `BenchmarkPreset.seed_list`; None: all of them; ours). The headline robot always
+        drives every seed.
+      frechet_tol_m: each path is simplified to within this continuous Frechet distance before
+        the exact continuous distance is computed, so every trial's value is within
+        2 x frechet_tol_m of the exact one (m; ours: 0.05, `metrics.continuous_frechet_bounded`).
     """
 
     scenarios: tuple[str, ...] = ("eval_crosswalk", "eval_lowlight", "eval_glass_hallway")
@@ -108,8 +118,21 @@ class EvalConfig:
     ped_speed_jitter: float = 0.25
     goal_radius_m: float = 0.5
     methods: tuple[str, ...] = METHODS
+    robots: tuple[str, ...] = ("husky", "jackal")
+    other_robot_seeds: int | None = None
+    frechet_tol_m: float = 0.05
 
     def __post_init__(self):
+        object.__setattr__(self, "robots", tuple(self.robots))
+        if not self.robots:
+            raise InputError("eval.robots: at least one evaluation robot is needed")
+        for r in self.robots:
+            if r not in ("jackal", "spot", "husky"):
+                raise InputError(f"eval.robots: unknown robot {r!r}; expected some of jackal, spot, husky")
+        if self.other_robot_seeds is not None and self.other_robot_seeds < 1:
+            raise InputError(f"eval.other_robot_seeds: must be >= 1 or None, got {self.other_robot_seeds}")
+        if not self.frechet_tol_m > 0:
+            raise InputError(f"eval.frechet_tol_m: must be > 0, got {self.frechet_tol_m}")
         if not self.world_seeds:
             raise InputError("eval.world_seeds: at least one layout is needed")
         if self.trials < 1:
@@ -118,6 +141,31 @@ class EvalConfig:
     @property
     def max_steps(self) -> int:
         return int(math.ceil(self.time_limit_s / self.dt - 1e-9))
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardRestart:
+    """The second stage of the appendix's two-stage reward training: a restart from the first
+    stage's best parameters at a lower rate, early-stopped (`halo_jax.reward.train.restart_config`).
+
+    The paper gives the two stages (a warm-up phase at a higher rate, then a restart at a lower
+    rate, stopped once it overfits); the figures are ours.
+
+    Attributes:
+      lr_scale: the restart's peak rate / the first stage's (ours: 0.1).
+      epochs: the restart's epochs at most (ours).
+      patience_epochs: early stopping: epochs without a better validation loss (ours).
+    """
+
+    lr_scale: float = 0.1
+    epochs: int = 50
+    patience_epochs: int = 10
+
+    def __post_init__(self):
+        if not self.lr_scale > 0:
+            raise InputError(f"reward_restart.lr_scale: must be > 0, got {self.lr_scale}")
+        if self.epochs < 1 or self.patience_epochs < 1:
+            raise InputError("reward_restart: epochs and patience_epochs must be >= 1")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,6 +193,8 @@ class BenchmarkPreset:
         learn from reward model i's relabelling. Every seed is evaluated in every trial.
       ladder: the diagnostic rows run besides the paper's methods (keys of `LADDER`; ours).
       bc: behaviour cloning's loop (`PolicyTrainConfig` with algo 'bc'; None: IQL's loop).
+      reward_restart: two-stage reward training (paper: the appendix's warm-up, then a restart at
+        a lower rate; `RewardRestart`), or None for the first stage alone.
     """
 
     name: str
@@ -167,6 +217,7 @@ class BenchmarkPreset:
     seeds: int = 1
     ladder: tuple[str, ...] = ()
     bc: PolicyTrainConfig | None = None
+    reward_restart: RewardRestart | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "ladder", tuple(self.ladder))
@@ -272,7 +323,8 @@ def _demo() -> BenchmarkPreset:
         name="demo", seed=0, robot="jackal", encoder="patchproj_std", image_px=image, resize_px=128,
         drives=DriveConfig(expert_drives=16, danger_drives=8, max_steps=200),
         extract=ExtractConfig(rate_hz=5.0, gap_s=0.5),
-        # 12 epochs: the warm-up and one cosine cycle, so the S = 3 reward models fit the budget.
+        # 12 epochs: the warm-up and one cosine cycle, so the S = 3 reward models fit the budget;
+        # one stage only (no `reward_restart`): a restart would add a second run per seed.
         reward=RewardTrainConfig(model=model, data=DatasetConfig(val_fraction=0.2, seed=0), batch_size=128,
                                  epochs=12, warmup_epochs=2, t0_epochs=10, patience_epochs=12, eval_batch_size=256,
                                  checkpoint_every=100_000, plot_every=4, learning_rate=1e-3),
@@ -281,8 +333,10 @@ def _demo() -> BenchmarkPreset:
         iql=PolicyTrainConfig(algo="iql", **loop),
         td3bc=PolicyTrainConfig(algo="td3bc", **loop),
         dwa=DWAConfig(),
-        # Five trials per seed and scenario, one in each layout: S = 3 gives 15 trials per cell.
-        eval=EvalConfig(trials=5, time_limit_s=40.0),
+        # Five trials per seed and scenario, one in each layout: S = 3 gives 15 trials per cell
+        # on the Husky (headline); the same-robot (Jackal) table drives the first seed only, so
+        # the second robot fits the demo's time budget (docs/benchmark.md).
+        eval=EvalConfig(trials=5, time_limit_s=40.0, other_robot_seeds=1),
         feature_batch=32, heatmap_frames=4,
         # BC (is it the data, the features or the network?) and the oracle reward with IQL (is
         # it the reward model?): two policy runs and two closed loops; every rung runs in standard.
@@ -301,7 +355,7 @@ def _standard() -> BenchmarkPreset:
         reward=dataclasses.replace(demo.reward, epochs=22, plot_every=5),
         iql=PolicyTrainConfig(algo="iql", **loop),
         td3bc=PolicyTrainConfig(algo="td3bc", **loop),
-        eval=dataclasses.replace(demo.eval, trials=10),
+        eval=dataclasses.replace(demo.eval, trials=10, other_robot_seeds=None),
     )
 
 
@@ -324,6 +378,9 @@ def _paper() -> BenchmarkPreset:
         eval=EvalConfig(trials=10, time_limit_s=60.0),
         feature_batch=16, heatmap_frames=6,
         seeds=5, ladder=LADDER,
+        # The appendix's two stages: the 200 epochs above (warm-up at the higher rate), then a
+        # restart at a tenth of it, early-stopped (figures ours).
+        reward_restart=RewardRestart(lr_scale=0.1, epochs=50, patience_epochs=10),
     )
 
 

@@ -3,7 +3,8 @@
 This module picks what to show and reads the run's files; the figures are drawn by
 `halo_jax.viz.report`.
 
-    table.md, table.csv        ours beside the paper's Table 1 (`halo_jax.benchmark.table`)
+    table.md, table.csv        ours beside the paper's Table 1 (`halo_jax.benchmark.table`), one
+                               table per evaluation robot: the Husky (headline), then the Jackal
     plots/trajectories_<scenario>.png   every method's path over the map in the scenario's first
                                trial, the expert's dashed (`halo_jax.viz.report`)
     plots/trials_<scenario>.png         all trials of the scenario, one small map each
@@ -26,7 +27,7 @@ import numpy as np
 
 from halo_jax.io import atomic_write_bytes
 
-__all__ = ["write_report", "load_table", "summary_text"]
+__all__ = ["write_report", "load_table", "load_tables", "summary_text"]
 
 _LABELS = {"dwa": "DWA (LiDAR)", "her_td3bc": "HER + TD3-BC", "her_iql": "HER + IQL", "halo_td3bc": "HALO + TD3-BC",
            "halo_iql": "HALO + IQL", "halo_dwa": "HALO + DWA", "bc": "BC (diag.)", "oracle_iql": "Oracle + IQL (diag.)",
@@ -34,12 +35,24 @@ _LABELS = {"dwa": "DWA (LiDAR)", "her_td3bc": "HER + TD3-BC", "her_iql": "HER + 
 POLICY_DIRS = ("halo_iql", "halo_td3bc", "her_iql", "her_td3bc", "bc", "oracle_iql", "oracle_td3bc")
 
 
-def load_table(run_dir) -> dict:
-    """{table scenario key: {method: MethodResult}} from `eval/results.json`."""
+def _cells(table: dict) -> dict:
     from halo_jax.benchmark.table import MethodResult
 
+    return {s: {m: MethodResult(**c) for m, c in cells.items()} for s, cells in table.items()}
+
+
+def load_table(run_dir) -> dict:
+    """{table scenario key: {method: MethodResult}} of the headline robot from `eval/results.json`."""
     res = json.loads((Path(run_dir) / "eval" / "results.json").read_text())
-    return {s: {m: MethodResult(**c) for m, c in cells.items()} for s, cells in res["table"].items()}
+    return _cells(res["table"])
+
+
+def load_tables(run_dir) -> dict:
+    """{robot: {table scenario key: {method: MethodResult}}}, headline robot first (a run without
+    per-robot tables: its one table under the training robot's name)."""
+    res = json.loads((Path(run_dir) / "eval" / "results.json").read_text())
+    tables = res.get("tables") or {res.get("train_robot", "jackal"): res["table"]}
+    return {r: _cells(t) for r, t in tables.items()}
 
 
 def _trajectory_plots(run: Path, out: Path, scenarios, trials: int, methods, robot_width_m: float) -> list[str]:
@@ -168,22 +181,29 @@ def ladder_text(run: Path, res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def summary_text(run: Path, table: dict, manifest: dict | None) -> str:
-    """The lines printed at the end of a benchmark run."""
+def summary_text(run: Path, table: dict, manifest: dict | None, *, train_robot: str = "jackal") -> str:
+    """The lines printed at the end of a benchmark run. `table`: one robot's table, or
+    {robot: table} for every evaluation robot (headline first)."""
     from halo_jax.benchmark.table import ALL_TITLES, SCENARIO_TITLES
 
     lines = [f"halo-jax benchmark: results in {run}/"]
-    for scen, cells in table.items():
-        lines.append(f"  {SCENARIO_TITLES.get(scen, scen)}")
-        for m, c in cells.items():
-            lines.append(f"    {ALL_TITLES.get(m, m):<18} success {c.success:5.1f}%  norm. length {c.norm_length:6.3f}"
-                         f"  Frechet {c.frechet:6.3f} m")
+    tables = table if table and all(k not in SCENARIO_TITLES for k in table) else {None: table}
+    for robot, tab in tables.items():
+        if robot is not None:
+            how = "the training robot" if robot == train_robot else f"trained on {train_robot} drives"
+            lines.append(f" driven by the {robot} ({how})")
+        for scen, cells in tab.items():
+            lines.append(f"  {SCENARIO_TITLES.get(scen, scen)}")
+            for m, c in cells.items():
+                cont = "" if np.isnan(c.frechet_cont) else f" (continuous {c.frechet_cont:6.3f} m)"
+                lines.append(f"    {ALL_TITLES.get(m, m):<18} success {c.success:5.1f}%  norm. length "
+                             f"{c.norm_length:6.3f}  Frechet {c.frechet:6.3f} m{cont}")
     if manifest:
         total = sum(s.get("wall_s", 0.0) for s in manifest.get("stages", {}).values())
         lines.append("  stage wall times (s): " + ", ".join(f"{k} {v.get('wall_s', 0):.0f}"
                                                            for k, v in manifest.get("stages", {}).items())
                      + f"; total {total:.0f} s")
-    lines += [f"  table:        {run}/table.md (and table.csv), ours beside the paper's Table 1",
+    lines += [f"  table:        {run}/table.md (and table.csv), ours beside the paper's Table 1, per robot",
               f"  trajectories: {run}/plots/trajectories_*.png (first trial), trials_*.png (all trials)",
               f"  actions:      {run}/plots/actions.png (the four policies' actions on five training frames)",
               f"  reward:       {run}/heatmaps/*.png (HALO reward on frames), curves in {run}/curves/",
@@ -205,20 +225,24 @@ def _actions_figure(run: Path) -> str | None:
 
 def write_report(ctx) -> dict:
     """Write the report of a finished evaluation into the run directory; returns what it wrote."""
-    from halo_jax.benchmark.table import to_csv, to_markdown
+    from halo_jax.benchmark.table import tables_csv, tables_markdown
+    from halo_jax.robots import RobotConfig
 
     run = Path(ctx.out)
     preset = ctx.preset
     res = json.loads((run / "eval" / "results.json").read_text())
-    table = load_table(run)
-    atomic_write_bytes(run / "table.md", to_markdown(table).encode())
-    atomic_write_bytes(run / "table.csv", to_csv(table).encode())
+    tables = load_tables(run)
+    err = res.get("frechet_tol_m")
+    atomic_write_bytes(run / "table.md", tables_markdown(tables, train_robot=preset.robot,
+                                                         frechet_err_m=None if err is None else 2 * err).encode())
+    atomic_write_bytes(run / "table.csv", tables_csv(tables).encode())
     out = {"table": ["table.md", "table.csv"]}
     for sub in ("plots", "heatmaps", "curves"):
         (run / sub).mkdir(exist_ok=True)
     methods = [m for m in res["methods"] if m != "expert"]
-    out["plots"] = _trajectory_plots(run, run / "plots", res["scenarios"], res["trials"], methods,
-                                     preset.robot_config.width_m)
+    # The plots show the headline robot's trials (eval/trials.npz), drawn with its width.
+    head = RobotConfig.preset(next(iter(tables)))
+    out["plots"] = _trajectory_plots(run, run / "plots", res["scenarios"], res["trials"], methods, head.width_m)
     out["heatmaps"] = _heatmaps(run, run / "heatmaps", preset, preset.heatmap_frames)
     out["curves"] = _curves(run, run / "curves")
     out["actions"] = _actions_figure(run)
@@ -229,7 +253,7 @@ def write_report(ctx) -> dict:
     manifest = None
     if (run / "manifest.json").exists():
         manifest = json.loads((run / "manifest.json").read_text())
-    text = summary_text(run, table, manifest)
+    text = summary_text(run, tables, manifest, train_robot=preset.robot)
     atomic_write_bytes(run / "summary.txt", (text + "\n").encode())
     ctx.log(text)
     return out
