@@ -2,7 +2,6 @@
 fresh optimiser and schedule, both paths agree, the curves show both stages, and a missing,
 foreign or damaged --init-from run is one line, exit 2."""
 
-import dataclasses
 import json
 import shutil
 
@@ -45,9 +44,11 @@ def test_restart_starts_from_stage1_best_with_a_fresh_optimiser(stage1, tmp_path
         np.testing.assert_array_equal(a, b)
     # At learning rate 0 nothing moves: the restart's parameters are stage 1's best, bit for bit,
     # and since no epoch beats the starting point's validation loss, the best stays the start.
-    frozen = restart_config(RUN1, root / "stage1", lr_scale=1.0, epochs=2)
-    hp = dict(default_reward_hparams(frozen), learning_rate=np.float32(0.0))
-    out = fit_reward(frozen, ds, tmp_path / "frozen", key=jax.random.key(5), hparams=hp, progress=False)
+    # (The rate is a traced hyperparameter: the frozen run and the real restart below share one
+    # configuration, so their programs compile once.)
+    cfg2 = restart_config(RUN1, root / "stage1", lr_scale=0.1, epochs=2)
+    hp = dict(default_reward_hparams(cfg2), learning_rate=np.float32(0.0))
+    out = fit_reward(cfg2, ds, tmp_path / "frozen", key=jax.random.key(5), hparams=hp, progress=False)
     st = out["state"]
     for a, b in zip(_leaves(st.params) + _leaves(st.best_params), _leaves(best1) * 2):
         np.testing.assert_array_equal(a, b)
@@ -57,7 +58,6 @@ def test_restart_starts_from_stage1_best_with_a_fresh_optimiser(stage1, tmp_path
     assert float(st.best_val) == pytest.approx(out["history"][0]["val/loss/total"], rel=1e-6)
     # A real restart: a fresh optimiser (step counts from 0) and a fresh schedule (the first
     # epoch runs at the new peak rate, no warm-up), and config.json records where it started.
-    cfg2 = restart_config(RUN1, root / "stage1", lr_scale=0.1, epochs=2)
     assert cfg2.learning_rate == pytest.approx(3e-4) and cfg2.warmup_epochs == 0
     second = fit_reward(cfg2, ds, tmp_path / "s2", key=jax.random.key(5), progress=False)
     spe = second["functions"].steps_per_epoch
@@ -69,9 +69,13 @@ def test_restart_starts_from_stage1_best_with_a_fresh_optimiser(stage1, tmp_path
     moved = max(float(np.max(np.abs(a - b))) for a, b in zip(_leaves(second["state"].params), _leaves(best1)))
     assert moved > 0
     # The in-graph path, started from the same parameters, gives the same run.
+    # The two programs round differently; on a parameter whose gradient is zero up to rounding
+    # (an attention key bias), AdamW's first steps are +-lr whatever the rounding's sign, so such
+    # elements agree to 2 lr per step; all but a few agree to float32 rounding.
     state, hist = jax.jit(make_reward_train(cfg2, ds))(jax.random.key(5), default_reward_hparams(cfg2), params)
-    for a, b in zip(_leaves(state.params), _leaves(second["state"].params)):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=5e-5)
+    a, b = (np.concatenate([x.ravel() for x in _leaves(s.params)]) for s in (state, second["state"]))
+    np.testing.assert_allclose(a, b, rtol=0, atol=2 * cfg2.learning_rate * int(state.step))
+    assert np.mean(np.isclose(a, b, rtol=1e-4, atol=5e-5)) > 0.99
     np.testing.assert_allclose(np.asarray(hist["val/loss/total"]), [h["val/loss/total"] for h in second["history"]],
                                rtol=1e-5)
     assert float(state.best_val) == pytest.approx(float(second["state"].best_val), rel=1e-5)
@@ -83,7 +87,7 @@ def test_restart_starts_from_stage1_best_with_a_fresh_optimiser(stage1, tmp_path
 
 def test_two_stage_function_runs_both_and_draws_both(stage1, tmp_path):
     _, _, ds, _ = stage1
-    cfg1 = dataclasses.replace(RUN1, epochs=1)
+    cfg1 = RUN1  # the module's stage 1 configuration: its programs are compiled already
     cfg2 = restart_config(cfg1, "ignored", lr_scale=0.1, epochs=2)
     out = fit_reward_two_stage(cfg1, cfg2, ds, tmp_path / "two", key=jax.random.key(2), progress=False)
     best1 = out["stage1"]["state"].best_params
@@ -93,8 +97,8 @@ def test_two_stage_function_runs_both_and_draws_both(stage1, tmp_path):
     assert json.loads((tmp_path / "two" / "stage2" / "config.json").read_text())["config"]["init_from"] == \
         str(tmp_path / "two" / "stage1")
     h = out["history"]
-    assert [r["stage"] for r in h] == [1, 2, 2] and [r["epoch"] for r in h] == [0, 1, 2]
-    assert [r["stage_epoch"] for r in h] == [0, 0, 1]
+    assert [r["stage"] for r in h] == [1, 1, 2, 2] and [r["epoch"] for r in h] == [0, 1, 2, 3]
+    assert [r["stage_epoch"] for r in h] == [0, 1, 0, 1]
     assert (tmp_path / "two" / "curves.png").stat().st_size > 1000
     assert (tmp_path / "two" / "stage2" / "curves.png").stat().st_size > 1000
 

@@ -27,6 +27,7 @@ arrays `hparams` carried in the state; everything shaped is static in the config
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from typing import Any, Callable, NamedTuple
@@ -244,7 +245,16 @@ def _frame_metrics(rewards, batch, hp, weights: LossWeights):
 
 
 def make_functions(config: RewardTrainConfig, n_train: int, n_val: int, n_devices: int = 1) -> TrainFunctions:
-    """Build the step, evaluation and early-stopping functions for a dataset of this size."""
+    """Build the step, evaluation and early-stopping functions for a dataset of this size.
+
+    Cached: equal arguments give the same functions, so the runs of one configuration in a
+    process (a resume, a restart, a second stage) trace and compile them once. `init_from` is no
+    part of them (it only says where `fit_reward` takes its starting parameters from)."""
+    return _make_functions(dataclasses.replace(config, init_from=None), n_train, n_val, n_devices)
+
+
+@functools.lru_cache(maxsize=16)
+def _make_functions(config: RewardTrainConfig, n_train: int, n_val: int, n_devices: int) -> TrainFunctions:
     model = RewardModel(config.model)
     bsz = batch_size_for(config, n_train, n_devices)
     spe = max(1, n_train // bsz)

@@ -320,7 +320,9 @@ def fit_policy(data, out_dir, config: PolicyTrainConfig, nets: Networks, algo_co
 
     pdata = PolicyData.from_offline(data, config.val_max, nets.config)
     grid = _grid(data)
-    fns = make_policy_functions(config, nets, algo_config, grid)
+    # The seeds are no part of the per-seed functions (they only pick the init keys): runs that
+    # differ only in their seeds share one set of functions, so one trace and one compilation.
+    fns = make_policy_functions(dataclasses.replace(config, seeds=(0,)), nets, algo_config, grid)
     seeds = config.seeds
     data_axes = None
     if rewards is not None:
@@ -372,4 +374,5 @@ def fit_policy(data, out_dir, config: PolicyTrainConfig, nets: Networks, algo_co
             bundles.append(export_policy(run.path / f"policy_seed{s}.msgpack", actor, nets.config, meta={
                 "algo": config.algo, "seed": s, "step": step, "reward": data.meta.get("reward"),
                 "val": {k: v for k, v in (last[-1] if last else {}).items() if k.startswith("val/")}}))
-    return {"agents": agents, "history": history, "functions": fns, "step": step, "bundles": bundles}
+    return {"agents": agents, "history": history, "functions": fns._replace(config=config), "step": step,
+            "bundles": bundles}
