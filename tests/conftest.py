@@ -299,18 +299,21 @@ def train_data() -> TrainingData:
 # `--dist loadgroup` hands out one group at a time, in collection order, to whichever worker is
 # free. Every module is one group, as with loadfile: its module fixtures are built once, and its
 # tests reuse the programs compiled by the tests before them in the same process. Modules run
-# longest first (CPU seconds measured on a fresh compilation cache, ours), so the last group a
-# worker starts is a short one: the benchmark pipeline module, the longest, starts first instead
-# of being left to run alone at the end. The SPLIT modules' tests are groups of their own (they
+# longest first (the modules' seconds in a full two-worker run on a fresh compilation cache,
+# ours), so the last group a worker starts is a short one: the longest start first instead of
+# being left to run alone at the end. The SPLIT modules' tests are groups of their own (they
 # share no compiled program worth keeping in one process), so both workers can take them. A module
 # missing from the list runs after the listed ones, in file order.
 HEAVIEST_FIRST = (
-    "test_benchmark_pipeline.py", "test_reward_train.py", "test_rl_train.py", "test_readme.py",
-    "test_rl_losses.py", "test_robot_ros.py", "test_sim_expert.py", "test_reward_sweep.py",
-    "test_reward_learning.py", "test_export.py", "test_reward_model.py", "test_losses.py",
-    "test_geometry.py", "test_cpu_kernels.py", "test_cli.py", "test_dwa.py", "test_bad_inputs_train.py",
+    "test_benchmark_seeds.py", "test_reward_two_stage.py", "test_vanp.py", "test_benchmark_pipeline.py",
+    "test_robot_ros.py", "test_rl_losses.py", "test_rl_options.py", "test_export.py", "test_sim_expert.py",
+    "test_reward_sweep.py", "test_reward_learning.py", "test_sim_speed.py", "test_reward_model.py",
+    "test_reward_train.py", "test_reward_diagnostics.py", "test_readme.py", "test_sim_privileged.py",
+    "test_rl_train.py", "test_planning_costs.py", "test_cpu_kernels.py", "test_sim_loop.py", "test_robot_vanp.py",
+    "test_cli.py", "test_sim_record.py", "test_dinov2_weights.py", "test_data_concurrency.py", "test_sim_render.py",
+    "test_dwa.py", "test_viz_actions.py", "test_losses.py",
 )
-SPLIT = frozenset({"test_readme.py", "test_rl_losses.py", "test_reward_sweep.py"})
+SPLIT = frozenset({"test_readme.py", "test_rl_losses.py", "test_reward_sweep.py", "test_benchmark_seeds.py"})
 
 
 def pytest_collection_modifyitems(config, items):
