@@ -159,9 +159,11 @@ def test_network_bank_pools_once_for_pooled_critics():
     nets = Networks(POOLED)
     full, small = (sample_batch(data, b, jax.random.key(7), 6) for b in (bank, pooled))
     acts = jax.random.uniform(jax.random.key(8), (6, 3, 2), minval=-1, maxval=1)
-    pp = nets.policy.init(jax.random.key(9), full.features, full.goal)
-    qp = nets.q.init(jax.random.key(9), full.features, full.goal, acts)
-    np.testing.assert_allclose(nets.policy.apply(pp, small.features, small.goal)[0],
-                               nets.policy.apply(pp, full.features, full.goal)[0], rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(nets.q.apply(qp, small.features, small.goal, acts),
-                               nets.q.apply(qp, full.features, full.goal, acts), rtol=1e-5, atol=1e-6)
+    # Jitted: one program per input shape instead of one per operation (eager Flax).
+    pp = jax.jit(nets.policy.init)(jax.random.key(9), full.features, full.goal)
+    qp = jax.jit(nets.q.init)(jax.random.key(9), full.features, full.goal, acts)
+    policy, q = jax.jit(nets.policy.apply), jax.jit(nets.q.apply)
+    np.testing.assert_allclose(policy(pp, small.features, small.goal)[0],
+                               policy(pp, full.features, full.goal)[0], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(q(qp, small.features, small.goal, acts),
+                               q(qp, full.features, full.goal, acts), rtol=1e-5, atol=1e-6)
