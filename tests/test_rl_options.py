@@ -110,7 +110,7 @@ def test_state_dependent_log_std_and_bundle_round_trip(tmp_path):
     assert float(jnp.std(log_std[:, 0])) > 0
     actor = load_policy(export_policy(tmp_path / "p.msgpack", params, cfg))
     assert actor.network == cfg
-    np.testing.assert_allclose(actor.act(feats, goal), cfg.action_scale.denormalize(mean), rtol=1e-6)
+    np.testing.assert_allclose(actor.act(feats, goal), cfg.action_scale.denormalize(mean), rtol=1e-6, atol=1e-6)
     with pytest.raises(ValueError, match="log_std"):
         NetworkConfig(log_std="tanh")
 

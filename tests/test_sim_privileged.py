@@ -146,7 +146,9 @@ def test_closed_loop_geometry_mode_and_encoder(scene):
     # The observation is render_geometry at the step's pose and pedestrians, and the drive moved.
     assert float(jnp.abs(trace.pose[-1] - trace.pose[0]).sum()) > 0.01
     d, s = geometry_trace(world, trace.pose, trace.ped_pos, CAM)
-    np.testing.assert_array_equal(np.asarray(trace.image[..., 0]), d)
+    # The loop's render and `geometry_trace` are two programs: depths agree to float32 rounding
+    # (a wrong pose or pedestrian moves them by centimetres); surface classes exactly.
+    np.testing.assert_allclose(np.asarray(trace.image[..., 0]), d, rtol=1e-5, atol=1e-5)
     np.testing.assert_array_equal(np.asarray(trace.image[..., 1]), s.astype(np.float32))
     # The encoder of the loop's images equals the drive's features computed offline.
     f_loop = np.asarray(enc(trace.image))

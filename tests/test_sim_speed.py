@@ -65,11 +65,21 @@ def test_closed_loop_with_fast_render_drives_the_same(monkeypatch):
     assert float(jnp.abs(f_tr.action[:, :, 1]).max()) > 0  # the image steered
     active = np.asarray(s_tr.active)
     assert bool(f_final.reached[1]) and active[1].sum() == 1 and active[[0, 2]].all()
-    same = lambda x, y: np.testing.assert_array_equal(np.asarray(x), np.asarray(y))  # noqa: E731
-    jax.tree.map(same, (f_final, f_carry), (s_final, s_carry))
-    for name in ("pose", "velocity", "ped_pos", "ped_vel", "scan", "active"):
-        same(getattr(f_tr, name), getattr(s_tr, name))
-    same(np.asarray(f_tr.action)[active], np.asarray(s_tr.action)[active])
-    same(np.asarray(f_tr.image)[active], np.asarray(s_tr.image)[active])
+    # The two renderers are two programs. Under the production compiler they give the same
+    # pixels bit for bit (test_batched_render_is_the_vectorised_render_bit_for_bit checks the
+    # frames alone); under the suite's compiler flags (tests/conftest.py) a pixel may round to
+    # its neighbouring level, which this image-steered policy turns into a 1e-4 steer. A wrong
+    # renderer moves many pixels by many levels: at most 1 level, on under 1 % of the pixels.
+    close = lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=1e-3)  # noqa: E731
+    jax.tree.map(close, (f_final, f_carry), (s_final, s_carry))
+    for name in ("pose", "velocity", "ped_pos", "ped_vel"):
+        close(getattr(f_tr, name), getattr(s_tr, name))
+    # A LiDAR beam grazing a wall turns a 1e-5 pose difference into millimetres of range.
+    np.testing.assert_allclose(np.asarray(f_tr.scan), np.asarray(s_tr.scan), rtol=1e-3, atol=1e-3)
+    np.testing.assert_array_equal(np.asarray(f_tr.active), active)
+    np.testing.assert_array_equal(np.asarray(f_final.reached), np.asarray(s_final.reached))
+    close(np.asarray(f_tr.action)[active], np.asarray(s_tr.action)[active])
+    diff = np.abs(np.asarray(f_tr.image)[active].astype(np.int16) - np.asarray(s_tr.image)[active].astype(np.int16))
+    assert diff.max() <= 1 and (diff > 0).mean() < 0.01
     # The finished trial's frames were not rendered.
     assert not np.asarray(f_tr.image)[~active].any() and np.asarray(s_tr.image)[~active].any()

@@ -167,7 +167,11 @@ def test_samples_history_waypoints_goal_frame_and_temporal_by_hand(tmp_path):
     # The frame bank is the resized frames.
     from halo_jax.vanp.data import resize_frames
 
-    np.testing.assert_array_equal(data.frames[3], np.asarray(resize_frames(ep.image(3), (16, 16))))
+    # One frame resized alone and in the bank's batch are two programs: their float sums may
+    # round to neighbouring uint8 values, nothing more.
+    one = np.asarray(resize_frames(ep.image(3), (16, 16)))
+    assert data.frames[3].dtype == one.dtype == np.uint8
+    np.testing.assert_allclose(data.frames[3].astype(np.int16), one.astype(np.int16), rtol=0, atol=1)
 
 
 def test_samples_refuse_a_frame_period_that_is_not_the_models(tmp_path):
