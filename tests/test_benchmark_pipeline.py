@@ -1,5 +1,5 @@
 """The benchmark pipeline: the tiny preset end to end (two seeds, every rung of the diagnostic
-ladder), the table's structure, resume, determinism.
+ladder, VANP), the table's structure, resume, determinism.
 
 The whole tiny pipeline runs once per session (module fixture, a few minutes on 2 CPU cores);
 the resume test reruns its learned half (reward model onwards) in a copy and must reproduce the
@@ -24,8 +24,8 @@ from halo_jax.benchmark.pipeline import MARKER_DIR, STAGES, run_benchmark
 from halo_jax.benchmark.presets import get_preset
 from halo_jax.benchmark.table import LADDER, METHODS, PAPER_TABLE1, SCENARIOS
 
-OURS = ("dwa", "her_td3bc", "her_iql", "halo_td3bc", "halo_iql", "halo_dwa")
-SEEDED = ("her_td3bc", "her_iql", "halo_td3bc", "halo_iql", "halo_dwa", "bc", "oracle_iql", "oracle_td3bc")
+OURS = ("dwa", "vanp", "her_td3bc", "her_iql", "halo_td3bc", "halo_iql", "halo_dwa")
+SEEDED = ("vanp", "her_td3bc", "her_iql", "halo_td3bc", "halo_iql", "halo_dwa", "bc", "oracle_iql", "oracle_td3bc")
 
 
 @pytest.fixture(scope="module")
@@ -182,9 +182,38 @@ def test_tiny_pipeline_writes_everything(tiny_run):
     with Image.open(out / "plots" / "actions.png") as im:
         assert im.format == "PNG" and im.width >= 800 and im.height >= 300
     assert list((out / "heatmaps").glob("*.png"))
-    for c in ("reward", "reward_seed0", "reward_seed1", "halo_iql", "bc", "oracle_iql", "oracle_td3bc"):
+    for c in ("reward", "reward_seed0", "reward_seed1", "halo_iql", "bc", "oracle_iql", "oracle_td3bc", "vanp",
+              "vanp_pretrain", "vanp_pretrain_seed0", "vanp_policy_seed0", "vanp_pretrain_seed1", "vanp_policy_seed1"):
         assert (out / "curves" / f"{c}.png").exists(), c
+    assert "| VANP | camera history + goal" in ladder and "| curves/vanp.png |" in ladder
     assert any("results in" in line for line in lines)  # the summary says where to look
+
+
+def test_tiny_pipeline_trains_vanp_per_seed_and_drive_loads_its_bundle(tiny_run):
+    from halo_jax.robot.controller import build_controller
+    from halo_jax.robot.presets import node_preset
+    from halo_jax.vanp.bundle import load_vanp
+    from halo_jax.vanp.presets import vanp_preset
+
+    out, manifest, _ = tiny_run
+    p = get_preset("tiny")
+    info = manifest["stages"]["policy_vanp"]["info"]
+    mc, tc = vanp_preset("tiny")
+    assert p.vanp == "tiny" and info["vanp_preset"] == "tiny" and info["seeds"] == list(p.seed_list)
+    assert (info["pretrain_steps"], info["policy_steps"]) == (tc.pretrain_steps, tc.policy_steps)
+    assert info["samples"]["train"] > 0 and info["samples"]["val"] > 0
+    for s in p.seed_list:
+        b = load_vanp(out / "bundles" / f"vanp_seed{s}.msgpack")
+        # The preset's sizes, the drives' frame period and robot limits, the encoder's view, the seed.
+        assert b.config.image_hw == mc.image_hw and b.config.frame_dt_s == p.drives.dt
+        assert b.config.action_scale == p.transitions.action_scale and b.camera == p.encoder_camera
+        assert b.meta["seed"] == s and b.meta["policy_steps"] == tc.policy_steps
+        assert np.isfinite(info["last"][str(s)]["val/ade"])
+    assert (out / "bundles" / "vanp.msgpack").read_bytes() == (out / "bundles" / "vanp_seed0.msgpack").read_bytes()
+    assert (out / "bundles" / "vanp_seed0.msgpack").read_bytes() != (out / "bundles" / "vanp_seed1.msgpack").read_bytes()
+    # `halo-jax drive --bundle bundles/vanp.msgpack` builds its controller from it on the Jackal.
+    c = build_controller(preset=node_preset("jackal"), bundle=str(out / "bundles" / "vanp.msgpack"))
+    assert c.method == "vanp" and c.image_size == p.image_px
 
 
 def test_table_structure(tiny_run):
@@ -207,9 +236,6 @@ def test_table_structure(tiny_run):
             seeds = [r["seed"] for r in every if r["scenario"] == s and r["method"] == m]
             assert seeds == (["0", "1", "all"] if m in SEEDED else ["0", "all"]), (s, m, seeds)
     for r in paper_rows + ladder_rows:
-        if r["method"] == "vanp":  # not reimplemented: the paper's number only
-            assert r["success_pct"] == "" and r["paper_success_pct"] != ""
-            continue
         n = 2 * (2 if r["method"] in SEEDED else 1)  # seeds x trials pooled in the `all` row
         assert int(r["trials"]) == n
         assert float(r["success_pct"]) in [100.0 * k / n for k in range(n + 1)]
@@ -217,6 +243,9 @@ def test_table_structure(tiny_run):
             assert r["paper_success_pct"] == ""
             continue
         assert float(r["norm_length"]) >= 0.0 and float(r["frechet_m"]) >= 0.0
+        if r["method"] not in PAPER_TABLE1[r["scenario"]]:  # VANP in scenario 3: the paper has none
+            assert (r["method"], r["scenario"], r["paper_success_pct"]) == ("vanp", "scenario3", "")
+            continue
         paper = PAPER_TABLE1[r["scenario"]][r["method"]]
         assert float(r["paper_success_pct"]) == paper[0] and float(r["paper_frechet_m"]) == paper[2]
     # The markdown: the paper's rows with "seeds x trials", then the ladder's own block.
@@ -233,6 +262,8 @@ def test_table_structure(tiny_run):
             assert z[f"{m}/path"].shape[:2] == (s, 3 * 2) and z[f"{m}/metric/success"].shape == (s, 3 * 2)
         # The seeds' policies differ, so they drive differently in the same trials.
         assert not np.array_equal(z["halo_iql/path"][0], z["halo_iql/path"][1])
+        assert not np.array_equal(z["vanp/path"][0], z["vanp/path"][1])
+    assert "| VANP | " in md and "not run" not in md
 
 
 def test_learned_methods_use_their_bundles(tiny_run):

@@ -61,6 +61,17 @@ def test_vicreg_terms_match_numpy(n, d, scale):
     np.testing.assert_allclose(float(loss), 25 * inv + 25 * var + cov, rtol=1e-4)
 
 
+def test_vicreg_terms_with_a_mask_are_those_of_the_marked_rows():
+    rng = np.random.default_rng(1)
+    z1, z2 = (rng.normal(size=(6, 4)).astype(np.float32) for _ in range(2))
+    junk = rng.normal(size=(5, 4)).astype(np.float32) * 100.0  # padding rows must not count
+    mask = jnp.asarray(np.arange(11) < 6)
+    got = vicreg_terms(jnp.asarray(np.concatenate([z1, junk])), jnp.asarray(np.concatenate([z2, -junk])), mask)
+    inv, var, cov = _np_vicreg(z1, z2)
+    np.testing.assert_allclose([float(got[k]) for k in ("invariance", "variance", "covariance")], [inv, var, cov],
+                               rtol=1e-4, atol=1e-7)
+
+
 def test_vicreg_hand_cases_and_finite_gradients():
     z = jnp.ones((5, 3))
     t = vicreg_terms(z, z)
@@ -234,6 +245,25 @@ def test_fit_vanp_trains_exports_a_bundle_that_round_trips_and_drives(fitted):
         assert (run / phase / "curves.png").stat().st_size > 0
         rows = [json.loads(x) for x in (run / phase / "metrics.jsonl").read_text().splitlines()]
         assert [r["step"] for r in rows] == [h["step"] for h in out[phase]]
+    # The device data is padded to fixed row counts; the validation metrics count the real
+    # samples only: the same numbers as on the unpadded validation set.
+    dd = VANPDeviceData.from_data(data, tc.val_max)
+    n_val = len(data.val["history"])
+    assert dd.frames.shape[0] % 256 == 0 and dd.val["history"].shape[0] % 256 == 0
+    assert int(dd.val["valid"].sum()) == n_val and int(dd.train["valid"].sum()) == len(data.train["history"])
+    bare = dd.replace(val={k: jnp.asarray(v) for k, v in data.val.items()})
+    fns = make_vanp_functions(TINY, tc)
+    params = jax.jit(fns.pretrain_init)(jax.random.key(5)).params  # the projector's BatchNorm too
+    for ev, args in ((fns.pretrain_eval, (params,)), (fns.policy_eval, (out["state"].params,))):
+        if ev is fns.policy_eval:
+            bank = jax.jit(fns.encode_bank)(out["state"].encoder, dd.frames)
+            args_p, args_b = args + (dd, bank), args + (bare, bank)
+        else:
+            args_p, args_b = args + (dd,), args + (bare,)
+        got = {k: float(v) for k, v in jax.jit(ev)(*args_p).items()}
+        want = {k: float(v) for k, v in jax.jit(ev)(*args_b).items()}
+        assert got == pytest.approx(want, rel=1e-4, abs=1e-6), ev
+    assert got == pytest.approx({k: pol[-1][k] for k in got}, rel=1e-6)  # what the run logged
     bundle_path = out["bundle"]
     blob = bundle_path.read_bytes()
     # Round trip: the loaded networks give exactly what the trained parameters give.
@@ -269,10 +299,10 @@ def test_an_interrupted_vanp_run_resumes_to_the_same_numbers(fitted, tmp_path):
     assert third["bundle"].read_bytes() == ref["bundle"].read_bytes()
 
 
-def _drives_the_closed_loop(bundle_path, b):
+def _loop_worlds_and_config():
     from halo_jax.sim import families as F
     from halo_jax.sim import world as W
-    from halo_jax.sim.loop import SimConfig, run_trials
+    from halo_jax.sim.loop import SimConfig
     from halo_jax.sim.render import default_camera
 
     def world(seed):
@@ -281,8 +311,14 @@ def _drives_the_closed_loop(bundle_path, b):
         wb.box(8.0, 6.5, 0.5, 0.5, 1.0, (0.8, 0.2, 0.2))
         return wb.build(start=(2.0, 5.0, 0.0), goal=(8.0, 5.0), family="sidewalk")
 
-    worlds = W.stack_worlds([world(0), world(1)])
-    cfg = SimConfig(camera=default_camera(size=24), dt=0.1, max_steps=4, record_images=True)
+    return W.stack_worlds([world(0), world(1)]), SimConfig(camera=default_camera(size=24), dt=0.1, max_steps=4,
+                                                           record_images=True)
+
+
+def _drives_the_closed_loop(bundle_path, b):
+    from halo_jax.sim.loop import run_trials
+
+    worlds, cfg = _loop_worlds_and_config()
     policy = make_vanp_policy(bundle_path, control_dt_s=0.1)
     carry0 = vanp_initial_carry(b, 2, control_dt_s=0.1)
     assert carry0["frames"].shape == (2, (TINY.span - 1) * 2 + 1, 16, 16, 3)
@@ -308,6 +344,28 @@ def _drives_the_closed_loop(bundle_path, b):
     gy = -np.sin(pose[:, 2]) * d[:, 0] + np.cos(pose[:, 2]) * d[:, 1]
     goal3 = jnp.asarray(np.stack([np.hypot(gx, gy), np.arctan2(gy, gx)], -1), jnp.float32)
     np.testing.assert_allclose(acts[:, 3], np.asarray(b.act(hist3, goal3)), rtol=1e-3, atol=1e-4)
+
+
+def test_every_seed_in_one_closed_loop_program_equals_each_seeds_own_loop(fitted, good_bundle):
+    """The benchmark's VANP evaluation (`run_vanp_seeds`: seeds x trials, one program) drives each
+    seed's bundle exactly as that bundle's own `run_trials` does in the same trials."""
+    import dataclasses as dc
+
+    from halo_jax.benchmark.vanp_stage import run_vanp_seeds
+    from halo_jax.sim.loop import run_trials
+
+    worlds, cfg = _loop_worlds_and_config()
+    cfg = dc.replace(cfg, record_images=False)
+    bundles = [load_vanp(fitted[2]["bundle"]), load_vanp(good_bundle)]
+    key = jax.random.key(3)
+    final, trace = run_vanp_seeds(bundles, worlds, key, cfg)
+    assert trace.action.shape == (2, 2, 4, 2)
+    for s, b in enumerate(bundles):
+        f1, t1, _ = run_trials(make_vanp_policy(b, control_dt_s=cfg.dt), worlds,
+                               vanp_initial_carry(b, 2, control_dt_s=cfg.dt), key, cfg)
+        np.testing.assert_allclose(np.asarray(trace.action[s]), np.asarray(t1.action), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(final.robot.pose[s]), np.asarray(f1.robot.pose), rtol=1e-5, atol=1e-5)
+    assert not np.allclose(np.asarray(trace.action[0]), np.asarray(trace.action[1]))
 
 
 # --- hostile bundles ----------------------------------------------------------------------------
@@ -391,3 +449,11 @@ def test_presets_build_and_take_the_robot_and_frame_period():
     assert vanp_preset("paper")[0].history == 6 and vanp_preset("paper")[0].pred_len == 20
     with pytest.raises(InputError, match="unknown 'huge'"):
         vanp_preset("huge")
+    # Each benchmark preset names its VANP sizes; an unknown name is refused when the preset is made.
+    from halo_jax.benchmark.presets import get_preset
+
+    assert {n: get_preset(n).vanp for n in ("tiny", "demo", "standard", "paper")} == {
+        "tiny": "tiny", "demo": "demo", "standard": "demo", "paper": "paper"}
+    assert "vanp" in get_preset("demo").eval.methods
+    with pytest.raises(InputError, match="vanp: unknown VANP preset 'huge'"):
+        dataclasses.replace(get_preset("tiny"), vanp="huge")

@@ -8,6 +8,7 @@
     reward     train the reward model (`halo_jax.reward.train.fit_reward`) and export its bundle
     relabel    transitions with hindsight goals, relabelled with the HALO and the HER reward
     policy_*   IQL and TD3-BC on each reward (`halo_jax.rl.train.fit_policy`), exported as bundles
+    policy_vanp  VANP pre-trained and its policy trained on the same episodes (`halo_jax.benchmark.vanp_stage`)
     evaluate   closed loop in the three unseen scenarios (`halo_jax.benchmark.evaluate`)
     report     table.md / table.csv, plots, heat-maps, curves, summary (`halo_jax.benchmark.report`)
 
@@ -39,7 +40,7 @@ __all__ = ["STAGES", "BenchmarkContext", "run_benchmark", "stage_done", "read_ma
 
 STAGES = ("simulate", "extract", "answer", "features", "reward", "relabel",
           "policy_halo_iql", "policy_halo_td3bc", "policy_her_iql", "policy_her_td3bc",
-          "policy_bc", "policy_oracle_iql", "policy_oracle_td3bc", "evaluate", "report")
+          "policy_bc", "policy_oracle_iql", "policy_oracle_td3bc", "policy_vanp", "evaluate", "report")
 LADDER_STAGES = {"policy_bc": "bc", "policy_oracle_iql": "oracle_iql", "policy_oracle_td3bc": "oracle_td3bc"}
 MARKER_DIR = ".stages"
 MANIFEST = "manifest.json"
@@ -548,6 +549,10 @@ def stage_evaluate(ctx: BenchmarkContext) -> dict:
                 params = _stacked_params([ctx.path("bundles", f"reward_seed{s}.msgpack") for s in seeds],
                                          read_reward_bundle)
                 runs[m] = E.seed_records(*E.run_seeds(halo_dwa, params, worlds, key, cam_cfg), cam_cfg)
+            elif m == "vanp":  # its own network and an image-history carry: its own program
+                from halo_jax.benchmark.vanp_stage import vanp_records
+
+                runs[m] = vanp_records(ctx, worlds, key, cam_cfg)
             elif m in LEARNED:
                 params = _stacked_params([ctx.path("bundles", f"{m}_seed{s}.msgpack") for s in seeds],
                                          read_policy_bundle)
@@ -585,6 +590,13 @@ def stage_evaluate(ctx: BenchmarkContext) -> dict:
             "wall_s": {m: round(runs[m][0]["wall_s"], 2) for m in methods}}
 
 
+def _vanp_stage(ctx: BenchmarkContext) -> dict:
+    """Pre-train VANP and train its policy for every seed on the same episodes, export the bundles."""
+    from halo_jax.benchmark.vanp_stage import stage_policy_vanp
+
+    return stage_policy_vanp(ctx)
+
+
 def stage_report(ctx: BenchmarkContext) -> dict:
     """Table 1 beside the paper's, trajectory plots, reward heat-maps, curves and the summary."""
     from halo_jax.benchmark.report import write_report
@@ -595,7 +607,8 @@ def stage_report(ctx: BenchmarkContext) -> dict:
 STAGE_FUNCTIONS: dict[str, Callable[[BenchmarkContext], dict]] = {
     "simulate": stage_simulate, "extract": stage_extract, "answer": stage_answer, "features": stage_features,
     "reward": stage_reward, "relabel": stage_relabel,
-    **{name: _policy_stage(name) for name in STAGES if name.startswith("policy_")},
+    **{name: _policy_stage(name) for name in STAGES if name in ("policy_" + m for m in POLICY_METHODS)},
+    "policy_vanp": _vanp_stage,
     "evaluate": stage_evaluate, "report": stage_report,
 }
 
@@ -604,8 +617,10 @@ STAGE_FUNCTIONS: dict[str, Callable[[BenchmarkContext], dict]] = {
 
 
 def preset_stages(preset) -> tuple[str, ...]:
-    """The stages a preset runs: every stage but the ladder's policy runs it does not list."""
-    return tuple(s for s in STAGES if s not in LADDER_STAGES or LADDER_STAGES[s] in preset.ladder)
+    """The stages a preset runs: every stage but the ladder's policy runs it does not list (and
+    VANP's when its evaluation does not run it)."""
+    return tuple(s for s in STAGES if (s not in LADDER_STAGES or LADDER_STAGES[s] in preset.ladder)
+                 and (s != "policy_vanp" or "vanp" in preset.eval.methods))
 
 
 def run_benchmark(preset, out_dir, *, weights: str | None = None, progress: bool = True,

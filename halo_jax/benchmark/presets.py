@@ -42,7 +42,7 @@ from halo_jax.robots import RobotConfig
 
 __all__ = ["DriveConfig", "EvalConfig", "BenchmarkPreset", "PRESETS", "get_preset", "preset_names"]
 
-METHODS = ("dwa", "her_td3bc", "her_iql", "halo_td3bc", "halo_iql", "halo_dwa")
+METHODS = ("dwa", "vanp", "her_td3bc", "her_iql", "halo_td3bc", "halo_iql", "halo_dwa")
 # The diagnostic ladder (`halo_jax.benchmark.table.LADDER`): rows beneath the paper's methods.
 LADDER = ("bc", "oracle_iql", "oracle_td3bc", "oracle_dwa")
 
@@ -145,6 +145,8 @@ class BenchmarkPreset:
         learn from reward model i's relabelling. Every seed is evaluated in every trial.
       ladder: the diagnostic rows run besides the paper's methods (keys of `LADDER`; ours).
       bc: behaviour cloning's loop (`PolicyTrainConfig` with algo 'bc'; None: IQL's loop).
+      vanp: the VANP baseline's sizes, a `halo_jax.vanp.presets.vanp_preset` name ('tiny', 'demo',
+        'paper'; ours, docs/vanp.md lists each against VANP's own).
     """
 
     name: str
@@ -167,9 +169,14 @@ class BenchmarkPreset:
     seeds: int = 1
     ladder: tuple[str, ...] = ()
     bc: PolicyTrainConfig | None = None
+    vanp: str = "demo"
 
     def __post_init__(self):
+        from halo_jax.vanp.presets import VANP_PRESET_NAMES
+
         object.__setattr__(self, "ladder", tuple(self.ladder))
+        if self.vanp not in VANP_PRESET_NAMES:
+            raise InputError(f"vanp: unknown VANP preset {self.vanp!r}; expected one of {', '.join(VANP_PRESET_NAMES)}")
         if self.seeds < 1:
             raise InputError(f"seeds: must be >= 1, got {self.seeds}")
         for rung in self.ladder:
@@ -250,7 +257,7 @@ def _tiny() -> BenchmarkPreset:
         dwa=DWAConfig(),
         eval=EvalConfig(trials=2, time_limit_s=6.0),
         feature_batch=16, heatmap_frames=2,
-        seeds=2, ladder=LADDER,
+        seeds=2, ladder=LADDER, vanp="tiny",
     )
 
 
@@ -323,7 +330,7 @@ def _paper() -> BenchmarkPreset:
         dwa=DWAConfig(),
         eval=EvalConfig(trials=10, time_limit_s=60.0),
         feature_batch=16, heatmap_frames=6,
-        seeds=5, ladder=LADDER,
+        seeds=5, ladder=LADDER, vanp="paper",
     )
 
 

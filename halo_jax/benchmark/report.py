@@ -8,7 +8,8 @@ This module picks what to show and reads the run's files; the figures are drawn 
                                trial, the expert's dashed (`halo_jax.viz.report`)
     plots/trials_<scenario>.png         all trials of the scenario, one small map each
     heatmaps/frame_*.png       the HALO reward of a candidate grid drawn on training frames
-    curves/*.png               every reward model's and every policy's training curves
+    curves/*.png               every reward model's and every policy's training curves (VANP's:
+                               vanp_pretrain_seed<s>.png and vanp_policy_seed<s>.png per seed)
     ladder.md                  the diagnostic ladder: what each row reads, its reward model's train /
                                validation top-1 and Kendall tau, its curves
     bundles/                   reward_seed<s>.msgpack and <method>_seed<s>.msgpack per seed
@@ -28,7 +29,7 @@ from halo_jax.io import atomic_write_bytes
 
 __all__ = ["write_report", "load_table", "summary_text"]
 
-_LABELS = {"dwa": "DWA (LiDAR)", "her_td3bc": "HER + TD3-BC", "her_iql": "HER + IQL", "halo_td3bc": "HALO + TD3-BC",
+_LABELS = {"dwa": "DWA (LiDAR)", "vanp": "VANP", "her_td3bc": "HER + TD3-BC", "her_iql": "HER + IQL", "halo_td3bc": "HALO + TD3-BC",
            "halo_iql": "HALO + IQL", "halo_dwa": "HALO + DWA", "bc": "BC (diag.)", "oracle_iql": "Oracle + IQL (diag.)",
            "oracle_td3bc": "Oracle + TD3-BC (diag.)", "oracle_dwa": "Oracle + DWA (diag., privileged)"}
 POLICY_DIRS = ("halo_iql", "halo_td3bc", "her_iql", "her_td3bc", "bc", "oracle_iql", "oracle_td3bc")
@@ -105,7 +106,9 @@ def _curves(run: Path, out: Path) -> list[str]:
             dst = out / f"{name}.png"
             shutil.copyfile(src, dst)
             written.append(str(dst.relative_to(run)))
-    return written
+    from halo_jax.benchmark.vanp_stage import vanp_curves
+
+    return written + vanp_curves(run, out)
 
 
 def _reward_rows(run: Path) -> list[dict]:
@@ -137,6 +140,7 @@ def ladder_text(run: Path, res: dict) -> str:
 
     reads = {"dwa": "LiDAR + goal", "her_td3bc": "camera + goal; trained on the hand-engineered reward (LiDAR)",
              "her_iql": "camera + goal; trained on the hand-engineered reward (LiDAR)",
+             "vanp": "camera history + goal; its own encoder, pre-trained from scratch on the same episodes",
              "halo_td3bc": "camera + goal; trained on the learned reward", "halo_iql":
              "camera + goal; trained on the learned reward", "halo_dwa": "camera + goal (learned reward live)",
              **LADDER_READS}
@@ -157,6 +161,8 @@ def ladder_text(run: Path, res: dict) -> str:
             reward, cells = "oracle's targets", ["1 (exact)"] * 4
         elif m == "bc":
             reward, cells = "none", ["–"] * 4
+        elif m == "vanp":
+            reward, cells = "none (VICReg pre-training, then the recorded waypoints)", ["–"] * 4
         elif m.startswith("her"):
             reward, cells = "hand-engineered", ["–"] * 4
         else:

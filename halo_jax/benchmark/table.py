@@ -2,8 +2,7 @@
 
 Rows are (scenario, method); columns are success rate (%), normalised trajectory length and
 Frechet distance to the expert (m). The paper's real-robot numbers are reproduced verbatim
-from its Table 1 (VANP and the paper's DWA-less rows are kept where the paper has them; VANP is
-not reimplemented here, so it has no "ours" entry).
+from its Table 1 (the paper has no VANP row in scenario 3, so that cell shows ours beside "–").
 """
 
 from __future__ import annotations
@@ -169,7 +168,8 @@ def to_markdown(results: dict[str, dict[str, MethodResult]]) -> str:
     lines.append("(†) uses LiDAR. Ours: mean [95 % interval] over training seeds and trials (Wilson for one seed's "
                  "success rate, else a bootstrap over seeds, then trials, never narrower than the pooled trials' Wilson "
                  "interval); the shipped simulator. Paper: a real "
-                 "Clearpath Husky, 10 trials per cell, no intervals. VANP is not reimplemented.")
+                 "Clearpath Husky, 10 trials per cell, no intervals. VANP: reimplemented at smaller sizes, its encoder "
+                 "trained from scratch (docs/vanp.md).")
     ladder = ladder_rows(results)
     if ladder:
         lines += ["", "**Diagnostic ladder** (ours, not the paper's methods; each row says what it reads at test "

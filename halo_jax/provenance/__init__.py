@@ -70,6 +70,7 @@ CLASS_LABELS: dict[str, Label] = {
     # --- the preset itself
     "BenchmarkPreset.feature_batch": _ours("encoder batch size, a memory / speed choice"),
     "BenchmarkPreset.heatmap_frames": _ours("frames in the report's heat-map figure"),
+    "BenchmarkPreset.vanp": _ours("the VANP baseline's sizes, scaled from VANP's own (docs/vanp.md)"),
     # --- simulated drives (the paper records SCAND; the simulator is ours)
     "DriveConfig.families": _ours("the simulator's four training families; evaluation worlds stay unseen"),
     "DriveConfig.expert_drives": _ours("simulated stand-in for SCAND's teleoperated drives"),
@@ -187,7 +188,7 @@ CLASS_LABELS: dict[str, Label] = {
     "EvalConfig.ped_jitter_m": _ours("pedestrian start jitter"),
     "EvalConfig.ped_speed_jitter": _ours("pedestrian speed jitter"),
     "EvalConfig.goal_radius_m": _ours("arrival radius 0.5 m"),
-    "EvalConfig.methods": _paper("Table 1's methods (VANP not reproduced)"),
+    "EvalConfig.methods": _paper("Table 1's methods"),
 }
 
 #: Labels of one value of the paper preset, keyed by its path; they win over CLASS_LABELS.
@@ -212,6 +213,7 @@ PATH_LABELS: dict[str, Label] = {
     "seeds": _ours("five training seeds, each evaluated; the paper reports one run"),
     "ladder": _ours("the diagnostic rows, not the paper's methods"),
     "bc": _ours("behaviour cloning (a diagnostic) runs IQL's loop"),
+    "vanp": _ours("VANP's own history, horizon and widths with a small CNN from scratch (docs/vanp.md)"),
 }
 
 

@@ -33,6 +33,7 @@ _EXPORTS = {
     "read_vanp_bundle": "halo_jax.vanp.bundle",
     "make_vanp_policy": "halo_jax.vanp.bundle",
     "vanp_initial_carry": "halo_jax.vanp.bundle",
+    "vanp_policy_factory": "halo_jax.vanp.bundle",
 }
 
 __getattr__, __all__ = lazy_exports(__name__, _EXPORTS)

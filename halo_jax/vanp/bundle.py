@@ -32,7 +32,7 @@ from typing import Any, Callable
 from halo_jax.errors import InputError
 
 __all__ = ["VANP_FORMAT", "VANP_VERSION", "VANPBundle", "export_vanp", "read_vanp_bundle", "load_vanp",
-           "waypoint_twist", "make_vanp_policy", "vanp_initial_carry"]
+           "waypoint_twist", "make_vanp_policy", "vanp_policy_factory", "vanp_initial_carry"]
 
 VANP_FORMAT = "halo-jax/vanp-bundle"
 VANP_VERSION = 1
@@ -185,6 +185,38 @@ def vanp_initial_carry(bundle, n: int | None = None, *, control_dt_s: float | No
     return {"frames": jnp.zeros(lead + (s, h, w, 3), jnp.uint8), "started": jnp.zeros(lead, bool)}
 
 
+def vanp_policy_factory(config, *, control_dt_s: float | None = None) -> Callable:
+    """`factory(params) -> policy(obs, carry)`: the closed-loop policy of `make_vanp_policy` with
+    its parameters {"encoder": FrameEncoder's, "policy": VANPPolicyNet's} passed in, not closed
+    over, so one compiled loop serves every seed's parameters (vmapped) of one config."""
+    import jax.numpy as jnp
+
+    from halo_jax.vanp.data import resize_frames
+    from halo_jax.vanp.model import FrameEncoder, VANPPolicyNet
+
+    c = config
+    gap = c.history_stride * _steps_per_frame(c, control_dt_s)
+    encoder, net = FrameEncoder(c), VANPPolicyNet(c)
+
+    def factory(params):
+        def vanp_policy(obs, carry):
+            img = resize_frames(obs.image, c.image_hw)
+            buf = carry["frames"]
+            pushed = jnp.concatenate([buf[1:], img[None]], axis=0)
+            buf = jnp.where(carry["started"], pushed, jnp.broadcast_to(img[None], buf.shape))
+            frames = buf[::gap][-c.history:]
+            goal_xy = obs.goal.astype(jnp.float32)
+            goal = jnp.stack([jnp.hypot(goal_xy[0], goal_xy[1]), jnp.arctan2(goal_xy[1], goal_xy[0])])
+            feats = encoder.apply({"params": params["encoder"]}, frames[None])
+            wp, _ = net.apply({"params": params["policy"]}, feats, goal[None])
+            action = waypoint_twist(wp[0, c.track_steps - 1], c.track_steps * c.frame_dt_s, c.action_scale)
+            return action, {"frames": buf, "started": jnp.ones_like(carry["started"])}
+
+        return vanp_policy
+
+    return factory
+
+
 def make_vanp_policy(bundle, *, control_dt_s: float | None = None) -> Callable:
     """The closed-loop policy `(obs, carry) -> (action, carry)` of a VANP bundle (or its path).
 
@@ -194,30 +226,5 @@ def make_vanp_policy(bundle, *, control_dt_s: float | None = None) -> Callable:
     (history_stride x frame period)-th image of it. control_dt_s: the loop's step (s); the frame
     period must be a whole number of steps (default: equal).
     """
-    import jax.numpy as jnp
-
-    from halo_jax.vanp.data import resize_frames
-
     b = _loaded(bundle)
-    c = b.config
-    gap = c.history_stride * _steps_per_frame(c, control_dt_s)
-    enc_p, pol_p = b.encoder, b.policy
-    from halo_jax.vanp.model import FrameEncoder, VANPPolicyNet
-
-    encoder, net = FrameEncoder(c), VANPPolicyNet(c)
-
-    def vanp_policy(obs, carry):
-        img = resize_frames(obs.image, c.image_hw)
-        buf = carry["frames"]
-        pushed = jnp.concatenate([buf[1:], img[None]], axis=0)
-        buf = jnp.where(carry["started"], pushed, jnp.broadcast_to(img[None], buf.shape))
-        frames = buf[::gap][-c.history:]
-        goal_xy = obs.goal.astype(jnp.float32)
-        goal = jnp.stack([jnp.hypot(goal_xy[0], goal_xy[1]), jnp.arctan2(goal_xy[1], goal_xy[0])])
-        feats = encoder.apply({"params": enc_p}, frames[None])
-        wp, _ = net.apply({"params": pol_p}, feats, goal[None])
-        action = waypoint_twist(wp[0, c.track_steps - 1], c.track_steps * c.frame_dt_s, c.action_scale)
-        return action, {"frames": buf, "started": jnp.ones_like(carry["started"])}
-
-    return vanp_policy
-
+    return vanp_policy_factory(b.config, control_dt_s=control_dt_s)({"encoder": b.encoder, "policy": b.policy})

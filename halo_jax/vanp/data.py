@@ -150,7 +150,11 @@ def build_vanp_data(episodes: Sequence, config, tconfig=None, *, transform=None,
             imgs.append(eval_transform(im, transform) if transform is not None else im)
         if imgs:
             stack = np.stack(imgs)
-            banks.extend(np.asarray(resize(stack[i:i + batch])) for i in range(0, len(stack), batch))
+            for i in range(0, len(stack), batch):
+                # Every chunk padded to `batch` frames: one compiled resize, whatever the lengths.
+                chunk = stack[i:i + batch]
+                full = np.concatenate([chunk, np.zeros((batch - len(chunk),) + chunk.shape[1:], chunk.dtype)])
+                banks.append(np.asarray(resize(full))[:len(chunk)])
         parts.append(_episode_samples(ep, e, offset, config, tconfig, rng))
         offset += len(ep)
         if progress is not None:

@@ -47,16 +47,33 @@ def _off_diagonal_sq_sum(c):
     return jnp.sum(c * c) - jnp.sum(jnp.diag(c) ** 2) if d > 1 else jnp.float32(0.0)
 
 
-def vicreg_terms(z1, z2) -> dict:
-    """The three VICReg terms of (N, D), (N, D) embeddings (N >= 2): invariance, variance, covariance."""
+def vicreg_terms(z1, z2, mask=None) -> dict:
+    """The three VICReg terms of (N, D), (N, D) embeddings (N >= 2): invariance, variance, covariance.
+
+    mask: (N,) bool, the rows that count (None: all); the terms are those of the marked rows alone
+    (a validation set padded to a fixed size)."""
     chex.assert_rank([z1, z2], 2)
     chex.assert_equal_shape([z1, z2])
     z1 = z1.astype(jnp.float32)
     z2 = z2.astype(jnp.float32)
+    if mask is not None:
+        chex.assert_shape(mask, (z1.shape[0],))
+        w = mask.astype(jnp.float32)[:, None]
+        n = jnp.sum(w)
+        d = z1.shape[1]
+        invariance = jnp.sum(w * (z1 - z2) ** 2) / (n * d)
+        c1 = w * (z1 - jnp.sum(w * z1, axis=0) / n)
+        c2 = w * (z2 - jnp.sum(w * z2, axis=0) / n)
+        return _spread_terms(c1, c2, n, d, invariance)
     n, d = z1.shape
     invariance = jnp.mean((z1 - z2) ** 2)
     c1 = z1 - jnp.mean(z1, axis=0)
     c2 = z2 - jnp.mean(z2, axis=0)
+    return _spread_terms(c1, c2, n, d, invariance)
+
+
+def _spread_terms(c1, c2, n, d, invariance) -> dict:
+    """Variance and covariance terms of centred embeddings (zero rows do not count) over n rows."""
     std1 = jnp.sqrt(jnp.sum(c1 * c1, axis=0) / (n - 1) + 1e-4)
     std2 = jnp.sqrt(jnp.sum(c2 * c2, axis=0) / (n - 1) + 1e-4)
     variance = jnp.mean(jnp.maximum(1.0 - std1, 0.0)) + jnp.mean(jnp.maximum(1.0 - std2, 0.0))
@@ -66,17 +83,19 @@ def vicreg_terms(z1, z2) -> dict:
     return {"invariance": invariance, "variance": variance, "covariance": covariance}
 
 
-def vicreg_loss(z1, z2, coef: VICRegCoefficients = VICRegCoefficients()):
-    """(loss, info): the weighted VICReg loss of two (N, D) embeddings, info its three terms."""
-    t = vicreg_terms(z1, z2)
+def vicreg_loss(z1, z2, coef: VICRegCoefficients = VICRegCoefficients(), mask=None):
+    """(loss, info): the weighted VICReg loss of two (N, D) embeddings, info its three terms
+    (mask: as `vicreg_terms`)."""
+    t = vicreg_terms(z1, z2, mask)
     loss = coef.sim * t["invariance"] + coef.std * t["variance"] + coef.cov * t["covariance"]
     return loss, t
 
 
-def pretext_loss(z_vision, z_action, z_goal, coef: VICRegCoefficients = VICRegCoefficients()):
-    """(loss, info) of the pre-training: lambda VICReg(vision, goal) + (1 - lambda) VICReg(vision, action)."""
-    l_goal, t_goal = vicreg_loss(z_vision, z_goal, coef)
-    l_act, t_act = vicreg_loss(z_vision, z_action, coef)
+def pretext_loss(z_vision, z_action, z_goal, coef: VICRegCoefficients = VICRegCoefficients(), mask=None):
+    """(loss, info) of the pre-training: lambda VICReg(vision, goal) + (1 - lambda) VICReg(vision, action);
+    mask: (N,) bool rows that count (None: all)."""
+    l_goal, t_goal = vicreg_loss(z_vision, z_goal, coef, mask)
+    l_act, t_act = vicreg_loss(z_vision, z_action, coef, mask)
     loss = coef.vision_weight * l_goal + (1.0 - coef.vision_weight) * l_act
     info = {"pretext/loss": loss, "pretext/goal_loss": l_goal, "pretext/action_loss": l_act}
     info.update({f"pretext/goal_{k}": v for k, v in t_goal.items()})

@@ -236,17 +236,24 @@ class Projector(nn.Module):
     """VANP's projector: (Linear, BatchNorm, ReLU) per hidden width, then a Linear, no biases.
 
     The projector only exists in pre-training, where its BatchNorm always normalises with the
-    batch's own statistics; so it keeps no running averages (no mutable state).
+    batch's own statistics; so it keeps no running averages (no mutable state). `mask` (B,) bool:
+    the statistics of the rows it marks only (a validation set padded to a fixed size).
     """
 
     dims: tuple[int, ...]
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, mask=None):
         for i, d in enumerate(self.dims[:-1]):
             x = nn.Dense(d, use_bias=False, name=f"dense_{i}")(x)
-            mu = jnp.mean(x, axis=0)
-            var = jnp.var(x, axis=0)
+            if mask is None:
+                mu = jnp.mean(x, axis=0)
+                var = jnp.var(x, axis=0)
+            else:
+                w = mask.astype(x.dtype)[:, None]
+                n = jnp.sum(w)
+                mu = jnp.sum(w * x, axis=0) / n
+                var = jnp.sum(w * (x - mu) ** 2, axis=0) / n
             x = (x - mu) * jax.lax.rsqrt(var + 1e-5)
             x = x * self.param(f"bn_scale_{i}", nn.initializers.ones, (d,)) + self.param(
                 f"bn_bias_{i}", nn.initializers.zeros, (d,))
@@ -256,7 +263,8 @@ class Projector(nn.Module):
 
 class VANPPretext(nn.Module):
     """The pre-training model: (frames (B, H, h, w, 3), goal_frame (B, h, w, 3), waypoints (B, P, 2))
-    -> (z_vision, z_action, z_goal), each (B, projector_dims[-1])."""
+    -> (z_vision, z_action, z_goal), each (B, projector_dims[-1]). `mask` (B,) bool: the rows whose
+    statistics the projector's BatchNorm uses (None: all)."""
 
     config: VANPConfig
 
@@ -268,11 +276,11 @@ class VANPPretext(nn.Module):
         self.action_encoder = ActionEncoder(c)
         self.projector = Projector(c.projector_dims)
 
-    def __call__(self, frames, goal_frame, waypoints, train: bool = False):
+    def __call__(self, frames, goal_frame, waypoints, train: bool = False, mask=None):
         ctx = self.history(self.frame_encoder(frames), train)
-        z_vision = self.projector(ctx)
-        z_action = self.projector(self.action_encoder(waypoints, train))
-        z_goal = self.projector(self.frame_encoder(goal_frame))
+        z_vision = self.projector(ctx, mask)
+        z_action = self.projector(self.action_encoder(waypoints, train), mask)
+        z_goal = self.projector(self.frame_encoder(goal_frame), mask)
         return z_vision, z_action, z_goal
 
 

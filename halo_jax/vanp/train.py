@@ -85,8 +85,27 @@ class VANPTrainConfig:
             raise InputError(f"vanp.learning_rate: must be > 0, got {self.learning_rate}")
 
 
+PAD_ROWS = 256  # frame banks and sample sets are padded to a multiple of this many rows
+
+
+def _padded(a, rows: int):
+    a = np.asarray(a)
+    return np.concatenate([a, np.zeros((rows - a.shape[0],) + a.shape[1:], a.dtype)]) if rows > a.shape[0] else a
+
+
+def _rows(n: int) -> int:
+    return max(PAD_ROWS, -(-int(n) // PAD_ROWS) * PAD_ROWS)
+
+
 class VANPDeviceData(struct.PyTreeNode):
-    """The device arrays the steps read: the frame bank and the train / validation samples."""
+    """The device arrays the steps read: the frame bank and the train / validation samples.
+
+    `from_data` pads the frame bank and both sample sets with zero rows to a multiple of
+    `PAD_ROWS` and marks the real samples in `valid` (bool): the compiled steps depend on the
+    data's shapes, so runs on different episodes (the benchmark's, the tests') share them. The
+    steps draw batches from the valid rows only (they come first) and the validation metrics
+    count them only, so padding changes no number. Sample sets without `valid` are all valid.
+    """
 
     frames: jnp.ndarray
     train: dict
@@ -94,12 +113,25 @@ class VANPDeviceData(struct.PyTreeNode):
 
     @classmethod
     def from_data(cls, data, val_max: int) -> "VANPDeviceData":
-        if len(data.train["history"]) < 2:
+        n_train = len(data.train["history"])
+        if n_train < 2:
             raise InputError("episodes: fewer than 2 VANP training samples (every episode went to validation?)")
-        train = {k: jnp.asarray(v) for k, v in data.train.items()}
+
+        def padded(part, n):
+            rows = _rows(n)
+            out = {k: jnp.asarray(_padded(v[:n], rows)) for k, v in part.items()}
+            out["valid"] = jnp.asarray(np.arange(rows) < n)
+            return out
+
         n_val = min(len(data.val["history"]), val_max)
-        val = {k: jnp.asarray(v[:n_val]) for k, v in data.val.items()} if n_val >= 2 else None
-        return cls(frames=jnp.asarray(data.frames), train=train, val=val)
+        val = padded(data.val, n_val) if n_val >= 2 else None
+        return cls(frames=jnp.asarray(_padded(data.frames, _rows(len(data.frames)))),
+                   train=padded(data.train, n_train), val=val)
+
+
+def _count(part: dict):
+    """The number of valid samples of a (padded) sample set: they are its first rows."""
+    return jnp.sum(part["valid"]) if "valid" in part else part["history"].shape[0]
 
 
 class VANPPretrainState(struct.PyTreeNode):
@@ -129,20 +161,32 @@ class VANPFunctions(NamedTuple):
     train_config: VANPTrainConfig
 
 
-def waypoint_metrics(pred, target) -> dict:
-    """Mean squared error (m^2), average and final displacement errors (m) of (B, P, 2) waypoints."""
+def waypoint_metrics(pred, target, mask=None) -> dict:
+    """Mean squared error (m^2), average and final displacement errors (m) of (B, P, 2) waypoints
+    (mask: (B,) bool, the samples that count; None: all)."""
     d = jnp.sqrt(jnp.sum((pred - target) ** 2, axis=-1))
-    return {"waypoint_mse": jnp.mean((pred - target) ** 2), "ade": jnp.mean(d), "fde": jnp.mean(d[:, -1])}
+    if mask is None:
+        return {"waypoint_mse": jnp.mean((pred - target) ** 2), "ade": jnp.mean(d), "fde": jnp.mean(d[:, -1])}
+    w = mask.astype(jnp.float32)
+    n = jnp.sum(w)
+    return {"waypoint_mse": jnp.sum(w[:, None, None] * (pred - target) ** 2) / (n * pred[0].size),
+            "ade": jnp.sum(w[:, None] * d) / (n * d.shape[1]), "fde": jnp.sum(w * d[:, -1]) / n}
 
 
 def _mean_info(info):
     return jax.tree.map(lambda v: jnp.mean(v, axis=0), info)
 
 
-@functools.lru_cache(maxsize=8)
 def make_vanp_functions(model_config: VANPConfig, train_config: VANPTrainConfig) -> VANPFunctions:
     """The pure pieces of both phases (cached: equal configs give the same functions, so their
-    jitted versions compile once per process)."""
+    jitted versions compile once per process; the seed only chooses the key a run starts from, so
+    configs that differ in it alone share the functions too)."""
+    fns = _vanp_functions(model_config, dataclasses.replace(train_config, seed=0))
+    return fns._replace(train_config=train_config)
+
+
+@functools.lru_cache(maxsize=8)
+def _vanp_functions(model_config: VANPConfig, train_config: VANPTrainConfig) -> VANPFunctions:
     import optax
 
     mc, tc = model_config, train_config
@@ -164,7 +208,7 @@ def make_vanp_functions(model_config: VANPConfig, train_config: VANPTrainConfig)
 
     def pretrain_step(state, data, key):
         k_idx, k_drop = jax.random.split(key)
-        idx = jax.random.randint(k_idx, (b,), 0, data.train["history"].shape[0])
+        idx = jax.random.randint(k_idx, (b,), 0, _count(data.train))
         frames, goal_frame, wps = pretext_batch(data, idx)
 
         def loss_fn(params):
@@ -185,9 +229,10 @@ def make_vanp_functions(model_config: VANPConfig, train_config: VANPTrainConfig)
 
     def pretrain_eval(params, data):
         v = data.val
+        mask = v.get("valid")
         zv, za, zg = pretext.apply({"params": params}, data.frames[v["history"]], data.frames[v["goal_frame"]],
-                                   v["waypoints"], train=False)
-        loss, info = pretext_loss(zv, za, zg, coef)
+                                   v["waypoints"], train=False, mask=mask)
+        loss, info = pretext_loss(zv, za, zg, coef, mask)
         return {"val/pretext_loss": loss, "val/goal_loss": info["pretext/goal_loss"],
                 "val/action_loss": info["pretext/action_loss"]}
 
@@ -210,7 +255,7 @@ def make_vanp_functions(model_config: VANPConfig, train_config: VANPTrainConfig)
     def policy_step(state, data, bank, key):
         k_idx, k_drop = jax.random.split(key)
         t = data.train
-        idx = jax.random.randint(k_idx, (b,), 0, t["history"].shape[0])
+        idx = jax.random.randint(k_idx, (b,), 0, _count(t))
         feats = bank[t["history"][idx]]
 
         def loss_fn(params):
@@ -231,9 +276,11 @@ def make_vanp_functions(model_config: VANPConfig, train_config: VANPTrainConfig)
     def policy_eval(params, data, bank):
         v = data.val
         wp, tmp = policy_net.apply({"params": params}, bank[v["history"]], v["goal"], train=False)
-        m = waypoint_metrics(wp, v["waypoints"])
+        mask = v.get("valid")
+        m = waypoint_metrics(wp, v["waypoints"], mask)
+        w = jnp.ones_like(tmp) if mask is None else mask.astype(jnp.float32)
         return {"val/waypoint_mse": m["waypoint_mse"], "val/ade": m["ade"], "val/fde": m["fde"],
-                "val/temporal_mse": jnp.mean((tmp - v["temporal"]) ** 2)}
+                "val/temporal_mse": jnp.sum(w * (tmp - v["temporal"]) ** 2) / jnp.sum(w)}
 
     return VANPFunctions(pretrain_init=pretrain_init, pretrain_step=pretrain_step, pretrain_call=pretrain_call,
                          pretrain_eval=pretrain_eval, encode_bank=encode_bank, policy_init=policy_init,
@@ -250,9 +297,11 @@ def _run_phase(label: str, run, state, call, evaluate, steps: int, tc: VANPTrain
     """One phase's host loop on `run` (a RunDir): resume, calls, validation, checkpoints, curves.
     Returns (state, history, step, stopped)."""
     state, history, step = run.resume_state(state)
+    saved = [None]
 
     def save():
-        run.checkpoint_state(step, state, history, plot)
+        run.checkpoint_state(step, state, history, plot)  # writes the curves too
+        saved[0] = len(history)
 
     from halo_jax.training.run import progress_bar
 
@@ -271,8 +320,9 @@ def _run_phase(label: str, run, state, call, evaluate, steps: int, tc: VANPTrain
                 save()
     if run.latest_step() != step:
         save()
-    run.write_metrics(history)
-    plot(history, run.curves_path)
+    if saved[0] != len(history):  # the curves of the last save are already the whole history's
+        run.write_metrics(history)
+        plot(history, run.curves_path)
     run.close()
     return state, history, step, stopped
 
