@@ -24,7 +24,7 @@ import os
 import shutil
 
 import jax
-import jax.numpy as jnp
+import numpy as np
 
 from halo_jax.errors import InputError
 
@@ -104,7 +104,9 @@ def run_vanp_seeds(bundles, worlds, key, sim_config):
     for b in bundles[1:]:
         if b.config != config:
             raise InputError("bundles/vanp_seed*.msgpack: the seeds' VANP configs differ")
-    params = jax.tree.map(lambda *x: jnp.stack(x), *[{"encoder": b.encoder, "policy": b.policy} for b in bundles])
+    # Stacked on the host: one transfer, no per-leaf compiled stack.
+    params = jax.tree.map(lambda *x: np.stack([np.asarray(v) for v in x]),
+                          *[{"encoder": b.encoder, "policy": b.policy} for b in bundles])
     n = int(worlds.start.shape[0])
     carries = vanp_initial_carry(bundles[0], n, control_dt_s=sim_config.dt)
     return _seed_runner(config, sim_config)(worlds, carries, params, jax.random.split(key, n))
