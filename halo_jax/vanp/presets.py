@@ -29,10 +29,10 @@ def _sizes(name: str) -> tuple[VANPConfig, VANPTrainConfig]:
                                 steps_per_call=10, eval_every=20, checkpoint_every=40))
     if name == "demo":
         return (VANPConfig(),
-                # 100 + 300 updates of 32 (were 500 + 1000 of 64): the benchmark trains three seeds of
+                # 50 + 300 updates of 32 (were 500 + 1000 of 64): the benchmark trains three seeds of
                 # it inside the demo's budget (docs/vanp.md, "In the benchmark").
-                VANPTrainConfig(pretrain_steps=100, policy_steps=300, batch_size=32, steps_per_call=50,
-                                eval_every=100, checkpoint_every=300))
+                VANPTrainConfig(pretrain_steps=50, policy_steps=300, batch_size=32, steps_per_call=50,
+                                eval_every=50, checkpoint_every=300))
     if name == "paper":
         return (VANPConfig(image_hw=(98, 126), history=6, pred_len=20, cnn_channels=(32, 64, 128, 256),
                            feature_size=512, num_layers=4, num_heads=4, mlp_dim=1024, n_registers=4, dropout=0.4,
