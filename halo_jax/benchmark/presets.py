@@ -42,7 +42,7 @@ from halo_jax.robots import RobotConfig
 
 __all__ = ["DriveConfig", "EvalConfig", "RewardRestart", "BenchmarkPreset", "PRESETS", "get_preset", "preset_names"]
 
-METHODS = ("dwa", "her_td3bc", "her_iql", "halo_td3bc", "halo_iql", "halo_dwa")
+METHODS = ("dwa", "vanp", "her_td3bc", "her_iql", "halo_td3bc", "halo_iql", "halo_dwa")
 # The diagnostic ladder (`halo_jax.benchmark.table.LADDER`): rows beneath the paper's methods.
 LADDER = ("bc", "oracle_iql", "oracle_td3bc", "oracle_dwa")
 
@@ -195,6 +195,8 @@ class BenchmarkPreset:
       bc: behaviour cloning's loop (`PolicyTrainConfig` with algo 'bc'; None: IQL's loop).
       reward_restart: two-stage reward training (paper: the appendix's warm-up, then a restart at
         a lower rate; `RewardRestart`), or None for the first stage alone.
+      vanp: the VANP baseline's sizes, a `halo_jax.vanp.presets.vanp_preset` name ('tiny', 'demo',
+        'paper'; ours, docs/vanp.md lists each against VANP's own).
     """
 
     name: str
@@ -218,9 +220,14 @@ class BenchmarkPreset:
     ladder: tuple[str, ...] = ()
     bc: PolicyTrainConfig | None = None
     reward_restart: RewardRestart | None = None
+    vanp: str = "demo"
 
     def __post_init__(self):
+        from halo_jax.vanp.presets import VANP_PRESET_NAMES
+
         object.__setattr__(self, "ladder", tuple(self.ladder))
+        if self.vanp not in VANP_PRESET_NAMES:
+            raise InputError(f"vanp: unknown VANP preset {self.vanp!r}; expected one of {', '.join(VANP_PRESET_NAMES)}")
         if self.seeds < 1:
             raise InputError(f"seeds: must be >= 1, got {self.seeds}")
         for rung in self.ladder:
@@ -301,7 +308,7 @@ def _tiny() -> BenchmarkPreset:
         dwa=DWAConfig(),
         eval=EvalConfig(trials=2, time_limit_s=6.0),
         feature_batch=16, heatmap_frames=2,
-        seeds=2, ladder=LADDER,
+        seeds=2, ladder=LADDER, vanp="tiny",
     )
 
 
@@ -377,7 +384,7 @@ def _paper() -> BenchmarkPreset:
         dwa=DWAConfig(),
         eval=EvalConfig(trials=10, time_limit_s=60.0),
         feature_batch=16, heatmap_frames=6,
-        seeds=5, ladder=LADDER,
+        seeds=5, ladder=LADDER, vanp="paper",
         # The appendix's two stages: the 200 epochs above (warm-up at the higher rate), then a
         # restart at a tenth of it, early-stopped (figures ours).
         reward_restart=RewardRestart(lr_scale=0.1, epochs=50, patience_epochs=10),

@@ -3,9 +3,9 @@
 Rows are (scenario, method); columns are success rate (%), normalised trajectory length and
 Frechet distance to the expert (m), discrete and continuous (the paper's definition). A run
 evaluates several robots (`tables_markdown`, `tables_csv`): the headline table is the robot the
-bundles were deployed on (the paper's Husky), the second the robot they were trained on. The paper's real-robot numbers are reproduced verbatim
-from its Table 1 (VANP and the paper's DWA-less rows are kept where the paper has them; VANP is
-not reimplemented here, so it has no "ours" entry).
+bundles were deployed on (the paper's Husky), the second the robot they were trained on. The
+paper's real-robot numbers are reproduced verbatim from its Table 1 (the paper has no VANP row
+in scenario 3, so that cell shows ours beside "–").
 """
 
 from __future__ import annotations
@@ -188,7 +188,8 @@ def to_markdown(results: dict[str, dict[str, MethodResult]]) -> str:
     lines.append("(†) uses LiDAR. Ours: mean [95 % interval] over training seeds and trials (Wilson for one seed's "
                  "success rate, else a bootstrap over seeds, then trials, never narrower than the pooled trials' Wilson "
                  "interval); the shipped simulator. Paper: a real "
-                 "Clearpath Husky, 10 trials per cell, no intervals. VANP is not reimplemented.")
+                 "Clearpath Husky, 10 trials per cell, no intervals. VANP: reimplemented at smaller sizes, its encoder "
+                 "trained from scratch (docs/vanp.md).")
     ladder = ladder_rows(results)
     if ladder:
         lines += ["", "**Diagnostic ladder** (ours, not the paper's methods; each row says what it reads at test "
