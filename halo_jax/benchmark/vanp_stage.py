@@ -2,7 +2,7 @@
 
     stage_policy_vanp(ctx)                      pre-train + train VANP for every training seed on the
                                                 drives' episodes; bundles/vanp_seed<s>.msgpack
-    vanp_records(ctx, worlds, key, cam_cfg)     every seed x every trial in one closed-loop program
+    vanp_records(ctx, worlds, key, cam_cfg)     every seed (or `seeds`) x every trial in one closed-loop program
     vanp_curves(run, out)                       the curves of both phases of every seed, for the report
 
 VANP learns from the same training episodes as every other learned method (`_episode_dirs`), with
@@ -118,7 +118,8 @@ def vanp_records(ctx, worlds, key, cam_cfg, seeds=None) -> list[dict]:
     from halo_jax.benchmark import evaluate as E
     from halo_jax.vanp.bundle import load_vanp
 
-    bundles = [load_vanp(ctx.path("bundles", f"{METHOD}_seed{s}.msgpack")) for s in (ctx.preset.seed_list if seeds is None else seeds)]
+    seeds = ctx.preset.seed_list if seeds is None else seeds
+    bundles = [load_vanp(ctx.path("bundles", f"{METHOD}_seed{s}.msgpack")) for s in seeds]
     return E.seed_records(*run_vanp_seeds(bundles, worlds, key, cam_cfg), cam_cfg)
 
 
