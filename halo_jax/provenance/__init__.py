@@ -189,6 +189,17 @@ CLASS_LABELS: dict[str, Label] = {
     "EvalConfig.ped_speed_jitter": _ours("pedestrian speed jitter"),
     "EvalConfig.goal_radius_m": _ours("arrival radius 0.5 m"),
     "EvalConfig.methods": _paper("Table 1's methods"),
+    "EvalConfig.robots": _paper("Sec. 5: deployed on a Clearpath Husky with a RealSense D435i, a robot not in "
+                                "the training data; the same-robot (Jackal) table beside it is ours"),
+    "EvalConfig.other_robot_seeds": _ours("training seeds the same-robot table drives (None: all)"),
+    "EvalConfig.frechet_tol_m": _ours("path simplification before the exact continuous Frechet distance"),
+    # --- two-stage reward training: the stages are the appendix's ("an initial warm-up phase with a
+    # higher learning rate, followed by a restarted training phase with a lower learning rate"), the figures ours
+    "RewardRestart.lr_scale": _ours("the restart's rate over the first stage's; the paper says 'a lower "
+                                    "learning rate'"),
+    "RewardRestart.epochs": _ours("the restart's epochs at most"),
+    "RewardRestart.patience_epochs": _ours("early stopping of the restart ('terminated early once signs "
+                                           "of overfitting appeared'); the patience is ours"),
 }
 
 #: Labels of one value of the paper preset, keyed by its path; they win over CLASS_LABELS.
