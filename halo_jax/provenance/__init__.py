@@ -110,8 +110,8 @@ CLASS_LABELS: dict[str, Label] = {
     "RewardTrainConfig.micro_batch": _ours("gradient chunking, memory only (same gradient)"),
     "RewardTrainConfig.prefetch": _ours("host prefetch depth"),
     "RewardTrainConfig.plot_every": _ours("curve redraw interval"),
-    "RewardTrainConfig.init_from": _ours("a single stage here; the appendix's warm-up + restart runs as two "
-                                         "stages with train-reward --init-from"),
+    "RewardTrainConfig.init_from": _ours("the first stage starts fresh; the restart (reward_restart) starts "
+                                         "from its best, as train-reward --init-from does"),
     "DatasetConfig.val_fraction": _paper("20 % validation split, appendix Reward Model Training and Table 4"),
     "DatasetConfig.seed": _ours("fixed split seed"),
     "DatasetConfig.nan_check_chunk": _ours("frames read at a time by the NaN scan"),
