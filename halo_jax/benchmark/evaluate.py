@@ -53,8 +53,8 @@ import numpy as np
 from halo_jax.robots import RobotConfig
 
 __all__ = ["trial_worlds", "evaluation_worlds", "robot_cameras", "simplified_paths", "sim_config", "make_policy",
-           "run_method", "trial_record", "trial_metrics", "learned_policy_factory", "halo_dwa_factory", "oracle_dwa_policy", "run_seeds",
-           "seed_records", "summarise", "polar_goal", "EvalResult"]
+           "run_method", "trial_record", "trial_metrics", "learned_policy_factory", "halo_dwa_factory",
+           "oracle_dwa_policy", "run_seeds", "seed_records", "summarise", "polar_goal", "EvalResult"]
 
 
 def _robots(robot) -> tuple[RobotConfig, ...]:
