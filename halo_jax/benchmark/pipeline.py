@@ -339,7 +339,7 @@ def stage_reward(ctx: BenchmarkContext) -> dict:
     cfg = p.reward
     ds = load_preference_dataset(_episode_dirs(ctx), cfg.model, cfg.data)
     per_seed = []
-    restart = getattr(p, "reward_restart", None)
+    restart = p.reward_restart
     # One model per seed: its own initialisation and batch order (the key), the same split.
     # Sequential, not vmapped: `fit_reward` is a host loop with early stopping per run.
     with _atomic_dir(ctx.path("reward")) as tmp:
