@@ -14,7 +14,10 @@ from halo_jax.io import atomic_write_bytes, save_figure
 
 __all__ = ["draw_map", "save_map_png", "save_episode_gif"]
 
-TRAJECTORY_COLOURS = ["#e41a1c", "#377eb8", "#ff7f00", "#984ea3", "#00b3b3", "#a65628", "#f781bf", "#4daf4a"]
+# Twelve distinct colours (ours): one per method of the largest table (its paper rows and every
+# diagnostic rung), so no two rows of one figure share a colour; black is the expert's.
+TRAJECTORY_COLOURS = ["#e41a1c", "#377eb8", "#ff7f00", "#984ea3", "#00b3b3", "#a65628", "#f781bf", "#4daf4a",
+                      "#7f7f7f", "#bcbd22", "#000080", "#e7298a"]
 
 
 def _plt():
