@@ -29,25 +29,10 @@ import numpy as np
 
 
 def _hf_model(seed: int = 1):
-    import torch
-    from transformers import Dinov2Config as HFConfig, Dinov2Model
+    from halo_jax.nn.dinov2 import Dinov2Config
+    from halo_jax.nn.dinov2_reference import random_transformers_dinov2
 
-    hf = HFConfig(hidden_size=384, num_hidden_layers=12, num_attention_heads=6, mlp_ratio=4,
-                  image_size=518, patch_size=14, layer_norm_eps=1e-6, hidden_act="gelu",
-                  layerscale_value=1.0, attn_implementation="eager")
-    model = Dinov2Model(hf).eval()
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():  # non-trivial values everywhere, as the parity test does
-        for name, p in model.named_parameters():
-            if name.endswith("lambda1"):
-                p.copy_(0.5 + 0.5 * torch.rand(p.shape, generator=g))
-            elif "norm" in name and name.endswith("weight"):
-                p.copy_(1.0 + 0.2 * torch.randn(p.shape, generator=g))
-            elif name.endswith("bias"):
-                p.copy_(0.05 * torch.randn(p.shape, generator=g))
-            elif name.endswith("position_embeddings") or name.endswith("cls_token"):
-                p.copy_(0.5 * torch.randn(p.shape, generator=g))
-    return model
+    return random_transformers_dinov2(Dinov2Config(), seed=seed)
 
 
 def _our_params(model, config):

@@ -19,6 +19,7 @@ import torch.nn.functional as F
 
 from halo_jax.nn import dinov2, dinov2_weights
 from halo_jax.nn.dinov2 import Dinov2Config, torch_bicubic_resize
+from halo_jax.nn.dinov2_reference import random_transformers_dinov2
 from halo_jax.nn.dinov2_weights import load_encoder
 
 torch.manual_seed(0)
@@ -26,25 +27,7 @@ VITS = Dinov2Config()  # ViT-S/14: the shape that matters
 
 
 def _hf_model(config: Dinov2Config):
-    from transformers import Dinov2Config as HFConfig, Dinov2Model
-
-    hf = HFConfig(hidden_size=config.embed_dim, num_hidden_layers=config.depth,
-                  num_attention_heads=config.num_heads, mlp_ratio=int(config.mlp_ratio),
-                  image_size=518, patch_size=14, layer_norm_eps=1e-6, hidden_act="gelu",
-                  layerscale_value=1.0, attn_implementation="eager")
-    model = Dinov2Model(hf).eval()
-    g = torch.Generator().manual_seed(1)
-    with torch.no_grad():  # random, non-trivial values everywhere (LayerScale, LN affine, biases)
-        for name, p in model.named_parameters():
-            if name.endswith("lambda1"):
-                p.copy_(0.5 + 0.5 * torch.rand(p.shape, generator=g))
-            elif "norm" in name and name.endswith("weight"):
-                p.copy_(1.0 + 0.2 * torch.randn(p.shape, generator=g))
-            elif name.endswith("bias"):
-                p.copy_(0.05 * torch.randn(p.shape, generator=g))
-            elif name.endswith("position_embeddings") or name.endswith("cls_token"):
-                p.copy_(0.5 * torch.randn(p.shape, generator=g))
-    return model
+    return random_transformers_dinov2(config, seed=1)
 
 
 def _official_pos(pos_embed: torch.Tensor, grid: int) -> torch.Tensor:
