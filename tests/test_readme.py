@@ -83,11 +83,10 @@ def _serve_and_stop(cmd: str, cwd: Path, env: dict) -> dict:
     port = re.search(r"http://127\.0\.0\.1:(\d+)", cmd)
     if port and not _port_free(int(port.group(1))):
         cmd = cmd.split("#")[0].strip() + " --port 0"  # another process holds the default port
-    # A shell's background job inherits SIGINT ignored (`make test &`), and so would the server:
-    # give it the default disposition a user's terminal gives it, so Ctrl-C (SIGINT) stops it.
+    # Started from a background job (`make test &`) the server inherits SIGINT ignored; it sets
+    # its own handler (halo_jax.commands.annotate), so SIGINT below stops it all the same.
     proc = subprocess.Popen(["bash", "-c", f"exec {cmd}"], cwd=cwd, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+                            stderr=subprocess.PIPE, text=True)
     try:
         url, lines, deadline = None, [], time.time() + 120
         while url is None and time.time() < deadline:

@@ -76,6 +76,7 @@ def run(args) -> int:
     print(f"annotating {episode_dir} ({p['answered']}/{p['total']} frames answered, camera "
           f"{session.camera_name}{'; ' + session.camera_note if session.camera_note else ''})")
     print(f"open http://{shown}:{port}/  (Ctrl-C to stop; every answer is already saved)", flush=True)
+    _stop_on_signals()
     try:
         server.serve_forever(poll_interval=0.2)
     except KeyboardInterrupt:
@@ -84,3 +85,18 @@ def run(args) -> int:
         server.server_close()
         session.close()
     return 0
+
+
+def _stop_on_signals() -> None:
+    """Ctrl-C (SIGINT) and `kill` (SIGTERM) stop the server cleanly (lock released, exit 0).
+
+    A process started from a script's background job inherits SIGINT *ignored*, and Python then
+    installs no KeyboardInterrupt handler; a server that ignored Ctrl-C and `kill -INT` would be
+    surprising, so both signals are set here (main thread only: signal handlers live there)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
