@@ -341,8 +341,11 @@ def fit_policy(data, out_dir, config: PolicyTrainConfig, nets: Networks, algo_co
     state = init(jax.vmap(jax.random.key)(jnp.asarray(seeds)), hparams)
     state, history, step = run.resume_state(state)
 
+    def plot(h, path):
+        plot_policy_curves(h, path, config.algo)
+
     def save():
-        run.checkpoint_state(step, state, history, lambda h, path: plot_policy_curves(h, path, config.algo))
+        run.checkpoint_state(step, state, history, plot)
 
     hooked = False
     with progress_bar(f"train-policy {config.algo}", config.steps, step, "upd", progress) as update:
@@ -358,11 +361,7 @@ def fit_policy(data, out_dir, config: PolicyTrainConfig, nets: Networks, algo_co
             update(step, f"critic {rows[0].get('critic/loss') or float('nan'):.4g}")
             if step % config.checkpoint_every == 0 or step == config.steps or hooked:
                 save()
-    if run.latest_step() != step:
-        save()
-    run.write_metrics(history)
-    plot_policy_curves(history, run.curves_path, config.algo)
-    run.close()
+    run.finish_state(step, state, history, plot)
     bundles = []
     agents = state.agent
     if step >= config.steps:

@@ -116,6 +116,7 @@ class RunDir:
                                  f"{json.dumps(_lookup(self.config, diff))[:60]} now; resuming needs the same "
                                  f"configuration (pick another --out)")
         self._mgr = None
+        self._written = None  # len(history) of the last checkpoint_state, for finish_state
 
     @property
     def manager(self):
@@ -172,6 +173,18 @@ class RunDir:
         self.write_metrics(history)
         plot(history, self.curves_path)
         self.save(step, {"state": state}, {"history": history, "step": step})
+        self._written = len(history)
+
+    def finish_state(self, step: int, state, history: list[dict], plot: Callable) -> None:
+        """End such a loop: checkpoint `step` unless the newest checkpoint is it; metrics.jsonl and
+        the curves rewritten only if no checkpoint of this process wrote the whole `history` (a
+        finished run resumed with nothing left to do); then `close()`."""
+        if self.latest_step() != step:
+            self.checkpoint_state(step, state, history, plot)
+        elif self._written != len(history):
+            self.write_metrics(history)
+            plot(history, self.curves_path)
+        self.close()
 
     def latest_step(self) -> int | None:
         return self.manager.latest_step()

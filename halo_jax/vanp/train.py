@@ -297,11 +297,9 @@ def _run_phase(label: str, run, state, call, evaluate, steps: int, tc: VANPTrain
     """One phase's host loop on `run` (a RunDir): resume, calls, validation, checkpoints, curves.
     Returns (state, history, step, stopped)."""
     state, history, step = run.resume_state(state)
-    saved = [None]
 
     def save():
         run.checkpoint_state(step, state, history, plot)  # writes the curves too
-        saved[0] = len(history)
 
     from halo_jax.training.run import progress_bar
 
@@ -318,12 +316,7 @@ def _run_phase(label: str, run, state, call, evaluate, steps: int, tc: VANPTrain
             update(step, f"loss {row[loss_key]:.4g}")
             if step % tc.checkpoint_every == 0 or step == steps or stopped:
                 save()
-    if run.latest_step() != step:
-        save()
-    if saved[0] != len(history):  # the curves of the last save are already the whole history's
-        run.write_metrics(history)
-        plot(history, run.curves_path)
-    run.close()
+    run.finish_state(step, state, history, plot)
     return state, history, step, stopped
 
 
