@@ -268,26 +268,30 @@ def oracle_dwa_policy(*, robot: RobotConfig, dwa_config, grid=None) -> Callable:
 
 @functools.lru_cache(maxsize=16)
 def _seed_runner(factory, config):
-    """seeds x trials in one program: inner vmap over trials (params shared), outer over seeds
-    (worlds and keys shared, so every seed drives the very same trials with the same noise)."""
+    """seeds x trials in one program: inner vmap over trials (worlds, carries, keys; params
+    shared), outer over seeds (trials shared, so every seed drives the very same trials with the
+    same noise)."""
     from halo_jax.sim.loop import make_episode
 
-    def one(world, params, key):
-        final, trace, _ = make_episode(factory(params), config)(world, jnp.zeros((), jnp.float32), key)
+    def one(world, carry, params, key):
+        final, trace, _ = make_episode(factory(params), config)(world, carry, key)
         return final, trace
 
-    return jax.jit(jax.vmap(jax.vmap(one, in_axes=(0, None, 0)), in_axes=(None, 0, None)))
+    return jax.jit(jax.vmap(jax.vmap(one, in_axes=(0, 0, None, 0)), in_axes=(None, None, 0, None)))
 
 
-def run_seeds(factory: Callable, params, worlds, key, config):
+def run_seeds(factory: Callable, params, worlds, key, config, carries=None):
     """Every seed's policy in every trial, one jitted program: -> (final, trace) with leading (S, N).
 
-    factory: `params -> policy` (`learned_policy_factory`, `halo_dwa_factory`); params: the
-    seed-stacked parameter pytree (leading axis S). Trial i's key is the one `run_trials` gives
-    it (`jax.random.split(key, N)[i]`), so seed s's run equals `run_method(factory(params[s]), ...)`.
+    factory: `params -> policy` (`learned_policy_factory`, `halo_dwa_factory`,
+    `halo_jax.vanp.bundle.vanp_policy_factory`); params: the seed-stacked parameter pytree
+    (leading axis S); carries: each trial's initial carry (leading axis N; default a float32 zero
+    per trial, what the stateless policies take). Trial i's key is the one `run_trials` gives it
+    (`jax.random.split(key, N)[i]`), so seed s's run equals `run_method(factory(params[s]), ...)`.
     """
     n = worlds.start.shape[0]
-    return _seed_runner(factory, config)(worlds, params, jax.random.split(key, n))
+    carries = jnp.zeros((n,), jnp.float32) if carries is None else carries
+    return _seed_runner(factory, config)(worlds, carries, params, jax.random.split(key, n))
 
 
 def seed_records(final, trace, config) -> list[dict]:

@@ -19,7 +19,6 @@ second and later seeds reuse the first seed's compiled steps.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import os
 import shutil
 
@@ -77,28 +76,12 @@ def stage_policy_vanp(ctx) -> dict:
             "frames": int(data.frames.shape[0]), "seeds": list(seeds), "last": last}
 
 
-@functools.lru_cache(maxsize=8)
-def _seed_runner(model_config, sim_config):
-    """seeds x trials in one program, as `halo_jax.benchmark.evaluate.run_seeds`, with a carry
-    per trial (VANP's image history): inner vmap over trials (worlds, carries, keys), outer over
-    the seeds' parameters (trials shared, so every seed drives the very same trials)."""
-    from halo_jax.sim.loop import make_episode
-    from halo_jax.vanp.bundle import vanp_policy_factory
-
-    factory = vanp_policy_factory(model_config, control_dt_s=sim_config.dt)
-
-    def one(world, carry, params, key):
-        final, trace, _ = make_episode(factory(params), sim_config)(world, carry, key)
-        return final, trace
-
-    return jax.jit(jax.vmap(jax.vmap(one, in_axes=(0, 0, None, 0)), in_axes=(None, None, 0, None)))
-
-
 def run_vanp_seeds(bundles, worlds, key, sim_config):
     """Every seed's VANP bundle (`VANPBundle`s of one config) in every trial: (final, trace) with
     leading (S, N). Trial i's key is the one `run_trials` gives it, so seed s's run equals
     `run_trials(make_vanp_policy(bundles[s]), worlds, vanp_initial_carry(...), key, sim_config)`."""
-    from halo_jax.vanp.bundle import vanp_initial_carry
+    from halo_jax.benchmark.evaluate import run_seeds
+    from halo_jax.vanp.bundle import vanp_initial_carry, vanp_policy_factory
 
     config = bundles[0].config
     for b in bundles[1:]:
@@ -109,7 +92,8 @@ def run_vanp_seeds(bundles, worlds, key, sim_config):
                           *[{"encoder": b.encoder, "policy": b.policy} for b in bundles])
     n = int(worlds.start.shape[0])
     carries = vanp_initial_carry(bundles[0], n, control_dt_s=sim_config.dt)
-    return _seed_runner(config, sim_config)(worlds, carries, params, jax.random.split(key, n))
+    return run_seeds(vanp_policy_factory(config, control_dt_s=sim_config.dt), params, worlds, key, sim_config,
+                     carries=carries)
 
 
 def vanp_records(ctx, worlds, key, cam_cfg, seeds=None) -> list[dict]:
