@@ -31,7 +31,8 @@ from halo_jax.io import atomic_write_bytes
 __all__ = ["write_report", "load_table", "load_tables", "summary_text"]
 
 _LABELS = {"dwa": "DWA (LiDAR)", "vanp": "VANP", "her_td3bc": "HER + TD3-BC", "her_iql": "HER + IQL",
-           "halo_td3bc": "HALO + TD3-BC", "halo_iql": "HALO + IQL", "halo_dwa": "HALO + DWA", "bc": "BC (diag.)", "oracle_iql": "Oracle + IQL (diag.)",
+           "halo_td3bc": "HALO + TD3-BC", "halo_iql": "HALO + IQL", "halo_dwa": "HALO + DWA", "bc": "BC (diag.)",
+           "oracle_iql": "Oracle + IQL (diag.)",
            "oracle_td3bc": "Oracle + TD3-BC (diag.)", "oracle_dwa": "Oracle + DWA (diag., privileged)"}
 POLICY_DIRS = ("halo_iql", "halo_td3bc", "her_iql", "her_td3bc", "bc", "oracle_iql", "oracle_td3bc")
 

@@ -28,15 +28,24 @@ def _save_fig(fig, path: Path, dpi: int = 110) -> None:
     save_figure(fig, path, dpi=dpi, bbox_inches="tight")
 
 
-def _crop_to(ax, point_sets, margin_m: float = 2.5, min_span_m: float = 8.0) -> None:
-    """Zoom `ax` onto the points of `point_sets` ((K, >=2) arrays; the map's aspect kept), so the
-    paths fill the panel instead of a corner of the whole world."""
+def _bounds(point_sets, margin_m: float = 2.5, min_span_m: float = 8.0):
+    """(centre, half-size) (m, x and y) of the finite points of `point_sets` ((K, >=2) arrays)
+    with `margin_m` around them and at least `min_span_m` across; None without a finite point."""
     pts = np.concatenate([np.asarray(p, np.float64)[:, :2].reshape(-1, 2) for p in point_sets], 0)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     if not len(pts):
-        return
+        return None
     lo, hi = pts.min(0) - margin_m, pts.max(0) + margin_m
-    centre, half = (lo + hi) / 2, np.maximum((hi - lo) / 2, min_span_m / 2)
+    return (lo + hi) / 2, np.maximum((hi - lo) / 2, min_span_m / 2)
+
+
+def _crop_to(ax, point_sets) -> None:
+    """Zoom `ax` onto the points of `point_sets` (`_bounds`; the map's aspect kept), so the
+    paths fill the panel instead of a corner of the whole world."""
+    b = _bounds(point_sets)
+    if b is None:
+        return
+    centre, half = b
     ax.set_xlim(centre[0] - half[0], centre[0] + half[0])
     ax.set_ylim(centre[1] - half[1], centre[1] + half[1])
 
@@ -85,11 +94,7 @@ def save_trajectory_plots(out: Path, worlds, arr: dict, scenarios, trials: int, 
             wj = unstack_world(worlds, j)
             crops.append([*(arr[f"{m}/path"][j] for m in methods), arr["expert/path"][j],
                           np.asarray(wj.start)[None], np.asarray(wj.goal)[None]])
-        spans = []
-        for pts in crops:
-            q = np.concatenate([np.asarray(p, np.float64)[:, :2].reshape(-1, 2) for p in pts], 0)
-            q = q[np.all(np.isfinite(q), axis=1)]
-            spans.append(np.maximum(q.max(0) - q.min(0) + 5.0, 8.0) if len(q) else np.array([8.0, 8.0]))
+        spans = [np.array([8.0, 8.0]) if b is None else 2 * b[1] for b in map(_bounds, crops)]  # the crops' sizes
         aspect = float(np.median([w / h for w, h in spans]))
         cols = 1 if aspect > 2.5 else min(5, trials)
         rows = int(np.ceil(trials / cols))
