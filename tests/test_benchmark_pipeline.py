@@ -2,8 +2,8 @@
 ladder, VANP), the table's structure, resume, determinism.
 
 The whole tiny pipeline runs once per session (module fixture, a few minutes on 2 CPU cores);
-the resume test reruns its learned half (reward model onwards) in a copy and must reproduce the
-same table bit for bit while skipping the finished stages.
+the resume test reruns its learned half (reward model to VANP) in a copy and must reproduce
+every bundle byte for byte while skipping the finished stages.
 """
 
 from __future__ import annotations
@@ -30,11 +30,25 @@ OURS = ("dwa", "vanp", "her_td3bc", "her_iql", "halo_td3bc", "halo_iql", "halo_d
 SEEDED = ("vanp", "her_td3bc", "her_iql", "halo_td3bc", "halo_iql", "halo_dwa", "bc", "oracle_iql", "oracle_td3bc")
 
 
+# The stage before the closed loops: the learned half ends here.
+LAST_TRAINING_STAGE = STAGES[STAGES.index("evaluate") - 1]
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
+    """The tiny preset's run, in two calls: the training stages with the suite's fast-compiling
+    XLA settings, then evaluate and report (a resume) with XLA's optimisations on, as
+    `xla_optimized` does: the closed loops run far longer than they compile (the evaluate stage
+    took 144 process CPU s unoptimised, 108 optimised)."""
     out = tmp_path_factory.mktemp("bench") / "run"
     lines: list[str] = []
-    manifest = run_benchmark(get_preset("tiny"), out, progress=False, log=lines.append)
+    run_benchmark(get_preset("tiny"), out, progress=False, log=lines.append, stop_after=LAST_TRAINING_STAGE)
+    old = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", False)
+    try:
+        manifest = run_benchmark(get_preset("tiny"), out, progress=False, log=lines.append)
+    finally:
+        jax.config.update("jax_disable_most_optimizations", old)
     return out, manifest, lines
 
 
@@ -302,7 +316,13 @@ def test_table_structure(tiny_run):
     assert md.count("\n| ") >= 20
     both = list(csv.DictReader(io.StringIO((out / "table.csv").read_text())))
     every = [r for r in both if r["robot"] == "husky"]  # the headline table; the Jackal's follows
-    assert [r["robot"] for r in both] == ["husky"] * len(every) + ["jackal"] * len(every)
+    jackal = [r for r in both if r["robot"] == "jackal"]
+    assert [r["robot"] for r in both] == ["husky"] * len(every) + ["jackal"] * len(jackal)
+    # The same-robot table drives the first seed only (`other_robot_seeds = 1`): one seed row
+    # and the pooled one per cell, 1 x 2 trials each.
+    assert [(r["scenario"], r["method"]) for r in jackal if r["seed"] == "all"] == \
+        [(r["scenario"], r["method"]) for r in every if r["seed"] == "all"]
+    assert {r["seed"] for r in jackal} == {"0", "all"} and {int(r["trials"]) for r in jackal} == {2}
     paper_rows = [r for r in every if r["seed"] == "all" and r["block"] == "paper"]
     expected = [(s, m) for s in SCENARIOS for m in METHODS if m in OURS or m in PAPER_TABLE1[s]]
     assert [(r["scenario"], r["method"]) for r in paper_rows] == expected
@@ -357,6 +377,7 @@ def test_headline_is_the_husky_with_the_jackal_table_beside_it(tiny_run):
     out, _, _ = tiny_run
     res = json.loads((out / "eval" / "results.json").read_text())
     assert res["robots"] == ["husky", "jackal"] and res["train_robot"] == "jackal"
+    assert res["robot_seeds"] == {"husky": [0, 1], "jackal": [0]}  # the tiny preset's other_robot_seeds = 1
     assert res["table"] == res["tables"]["husky"] and set(res["tables"]) == {"husky", "jackal"}
     md = (out / "table.md").read_text()
     h = md.index("Headline: trained on Jackal drives, driven by the Clearpath Husky")
@@ -376,7 +397,8 @@ def test_headline_is_the_husky_with_the_jackal_table_beside_it(tiny_run):
         for m in ("expert", "dwa", "halo_dwa", "halo_iql"):
             step = np.hypot(*np.moveaxis(np.diff(zh[f"{m}/path"], axis=-2), -1, 0))
             assert step.max() <= RobotConfig.husky().v_max * dt + 1e-4, m
-            assert zh[f"{m}/path"].shape == zj[f"{m}/path"].shape
+            seeds = 1 if m in ("expert", "dwa") else 2  # the Jackal drives the first seed only
+            assert zh[f"{m}/path"].shape == (seeds,) + zj[f"{m}/path"].shape[1:] and zj[f"{m}/path"].shape[0] == 1
         # DWA's window is each robot's own (the Husky's 1.0 m/s, the Jackal's 2.0): they drive apart.
         assert not np.array_equal(zh["dwa/path"], zj["dwa/path"])
         # Same trial worlds: every robot starts every trial at the same pose.
@@ -408,7 +430,13 @@ def test_learned_methods_use_their_bundles(tiny_run):
     assert np.all(np.isfinite(r)) and r.shape == (2, 25) and np.ptp(r[0]) > 0
 
 
-def test_resume_skips_finished_stages_and_reproduces_the_table(tiny_run, tmp_path):
+def test_resume_skips_finished_stages_and_reproduces_the_learned_half(tiny_run, tmp_path):
+    """Interrupted after its features, a copy of the run resumes: the finished stages are skipped,
+    a half-written stage directory is cleared, and the learned half (every reward model, every
+    relabelling, every policy and VANP bundle) comes out byte for byte as in the first run. The
+    copy stops before the closed loops: their determinism given the bundles is
+    test_benchmark_seeds' (each seed's program against the vmapped one) and the fixture's own
+    two-call run is itself a resume of evaluate and report."""
     src, _, _ = tiny_run
     out = tmp_path / "run"
     shutil.copytree(src, out)
@@ -425,17 +453,29 @@ def test_resume_skips_finished_stages_and_reproduces_the_table(tiny_run, tmp_pat
     (out / "reward.partial").mkdir()
     (out / "reward.partial" / "junk").write_text("half-written")
     lines: list[str] = []
-    manifest = run_benchmark(get_preset("tiny"), out, progress=False, log=lines.append)
+    manifest = run_benchmark(get_preset("tiny"), out, progress=False, log=lines.append,
+                             stop_after=LAST_TRAINING_STAGE)
     for stage in STAGES[: STAGES.index("reward")]:
         assert f"[benchmark] {stage}: done before, skipped" in lines
         assert manifest["stages"][stage]["skipped_last_run"]
-    for stage in redo:
+    trained = STAGES[STAGES.index("reward"): STAGES.index(LAST_TRAINING_STAGE) + 1]
+    for stage in trained:
         assert not manifest["stages"][stage]["skipped_last_run"]
+        assert (out / MARKER_DIR / f"{stage}.json").exists()
+    assert not (out / MARKER_DIR / "evaluate.json").exists() and not (out / "eval").exists()
     assert bag.stat().st_mtime_ns == bag_mtime
     assert not (out / "reward.partial").exists()
-    # Determinism: the same seed gives the same table.
-    assert (out / "table.md").read_text() == (src / "table.md").read_text()
-    assert (out / "table.csv").read_text() == (src / "table.csv").read_text()
+    # Determinism: the same seeds give the same models and relabellings, byte for byte.
+    names = sorted(p.name for p in (src / "bundles").iterdir())
+    assert names == sorted(p.name for p in (out / "bundles").iterdir()) and len(names) > 20
+    for name in names:
+        assert (out / "bundles" / name).read_bytes() == (src / "bundles" / name).read_bytes(), name
+    for f in sorted((src / "offline").glob("*.npz")):
+        with np.load(f) as a, np.load(out / "offline" / f.name) as b:
+            assert sorted(a.files) == sorted(b.files)
+            for k in a.files:  # the metadata names the episodes by path: the copy's own
+                want = np.char.replace(a[k], str(src), str(out)) if a[k].dtype.kind == "U" else a[k]
+                np.testing.assert_array_equal(b[k], want, err_msg=f"{f.name}/{k}")
 
 
 def test_run_refuses_another_configuration(tiny_run):

@@ -306,7 +306,8 @@ def _tiny() -> BenchmarkPreset:
         td3bc=PolicyTrainConfig(algo="td3bc", steps=20, batch_size=32, updates_per_call=10, eval_every=20,
                                  checkpoint_every=20),
         dwa=DWAConfig(),
-        eval=EvalConfig(trials=2, time_limit_s=6.0),
+        # The same-robot (Jackal) table drives the first seed only, as the demo's does.
+        eval=EvalConfig(trials=2, time_limit_s=6.0, other_robot_seeds=1),
         feature_batch=16, heatmap_frames=2,
         seeds=2, ladder=LADDER, vanp="tiny",
     )
