@@ -105,6 +105,15 @@ def _read_json(path: Path) -> dict | None:
     return obj
 
 
+def _feature_meta(encoder, num_frames: int, transform: dict) -> dict:
+    """What a feature file's JSON records of its encoder, shape and transform."""
+    n, d = encoder.out_shape
+    return {"encoder": encoder.name, "pos_interp": encoder.pos_interp,
+            "weights_file": os.path.basename(encoder.weights_file) if encoder.weights_file else None,
+            "weights_sha256": encoder.weights_sha256, "shape": [int(num_frames), n, d], "dtype": DTYPE,
+            "transform": transform, "num_frames": int(num_frames)}
+
+
 def _identity(meta: dict) -> tuple:
     """What must agree for rows to belong to the same feature array."""
     return (meta.get("encoder"), meta.get("pos_interp"), meta.get("weights_sha256"),
@@ -170,12 +179,7 @@ def _write_features(ep, encoder, *, batch: int, transform: EvalTransform, force:
     n, d = encoder.out_shape
     if transform.crop != encoder.image_size:
         raise InputError(f"transform: crop {transform.crop} differs from the encoder's input size {encoder.image_size}")
-    want = {
-        "encoder": encoder.name, "pos_interp": encoder.pos_interp,
-        "weights_file": os.path.basename(encoder.weights_file) if encoder.weights_file else None,
-        "weights_sha256": encoder.weights_sha256, "shape": [t, n, d], "dtype": DTYPE,
-        "transform": transform.to_json(h, w), "num_frames": t,
-    }
+    want = _feature_meta(encoder, t, transform.to_json(h, w))
     final, meta_path = root / FEATURES_FILE, root / META_FILE
     partial, progress_path = root / PARTIAL_FILE, root / PROGRESS_FILE
 
@@ -251,17 +255,19 @@ def _write_features(ep, encoder, *, batch: int, transform: EvalTransform, force:
     return meta
 
 
-def read_features(episode_dir, expect_encoder: str | None = None) -> tuple[np.ndarray, dict]:
+def read_features(episode_dir, expect_encoder: str | None = None, *, name: str = "features") -> tuple[np.ndarray, dict]:
     """(features (T, N, D) float16 read-only memmap, meta dict) of a complete feature file.
 
+    `name`: the file stem, `features` (the encoder's, `write_features`) or a feature file written
+    beside them (`write_feature_array`, e.g. the benchmark's `privileged_features`).
     Raises InputError naming the file when it is missing, incomplete, inconsistent, or made with
     an encoder other than `expect_encoder` (when given).
     """
     root = Path(episode_dir)
-    meta_path = root / META_FILE
+    meta_path = root / f"{name}.json"
     meta = _read_json(meta_path)
     if meta is None:
-        if (root / PROGRESS_FILE).exists():
+        if name == "features" and (root / PROGRESS_FILE).exists():
             raise InputError(f"{meta_path}: missing: features are incomplete (an interrupted run; "
                              f"rerun `halo-jax features {root}` to finish)")
         raise InputError(f"{meta_path}: missing (run `halo-jax features {root}` first)")
@@ -270,7 +276,7 @@ def read_features(episode_dir, expect_encoder: str | None = None) -> tuple[np.nd
     if expect_encoder is not None and meta.get("encoder") != expect_encoder:
         raise InputError(f"{meta_path}: features were made with encoder {meta.get('encoder')!r}, "
                          f"expected {expect_encoder!r}")
-    path = root / FEATURES_FILE
+    path = root / f"{name}.npy"
     try:
         arr = np.load(path, mmap_mode="r", allow_pickle=False)
     except FileNotFoundError:
@@ -288,3 +294,32 @@ def read_features(episode_dir, expect_encoder: str | None = None) -> tuple[np.nd
     if meta.get("num_frames") is not None and meta.get("num_frames") != arr.shape[0]:
         raise InputError(f"{path}: {arr.shape[0]} rows, features.json says num_frames={meta.get('num_frames')!r}")
     return arr, meta
+
+
+def write_feature_array(episode_dir, features, encoder, *, name: str, transform: dict) -> dict:
+    """Write a whole (T, N, D) feature array computed elsewhere as `<name>.npy` + `<name>.json` in
+    `episode_dir`, in `read_features`' format (float16, `complete` meta naming `encoder`);
+    returns the meta. A file beside the encoder's own features: `name` "features" is refused.
+
+    Each file is written atomically; the order (old meta out, array in, new meta in) means a
+    kill in between leaves no meta, which `read_features` reports as missing.
+    """
+    from halo_jax.io import atomic_save_npy
+
+    if name == "features":
+        raise ValueError("name: 'features' is the encoder's own file (write_features writes it)")
+    root = Path(episode_dir)
+    arr = np.asarray(features)
+    if arr.ndim != 3 or tuple(arr.shape[1:]) != tuple(encoder.out_shape):
+        raise InputError(f"{root / (name + '.npy')}: expected (T, {', '.join(map(str, encoder.out_shape))}) "
+                         f"features, got {tuple(arr.shape)}")
+    with np.errstate(over="ignore"):
+        rows = arr.astype(np.float16)
+    if not np.all(np.isfinite(rows)):
+        raise InputError(f"{root / (name + '.npy')}: non-finite features from {encoder.name}")
+    meta = {**_feature_meta(encoder, rows.shape[0], transform), "complete": True}
+    meta_path = root / f"{name}.json"
+    meta_path.unlink(missing_ok=True)
+    atomic_save_npy(root / f"{name}.npy", rows)
+    _write_json(meta_path, meta)
+    return meta

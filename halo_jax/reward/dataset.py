@@ -165,12 +165,13 @@ class PreferenceDataset:
 
 
 def load_preference_dataset(episode_dirs: Sequence, model: RewardModelConfig = RewardModelConfig(),
-                            config: DatasetConfig = DatasetConfig()) -> PreferenceDataset:
+                            config: DatasetConfig = DatasetConfig(), *, features: str = "features") -> PreferenceDataset:
     """Assemble the preference dataset from episode directories.
 
     Each episode needs `meta.json` + odometry (read_episode), `answers.json` (read_answers; an
     episode without answers contributes no frames) and `features.npy`/`features.json`
-    (read_features) made by the encoder `model.encoder` names.
+    (read_features) made by the encoder `model.encoder` names; `features` names another feature
+    file of the episodes (`<features>.npy`, e.g. the benchmark's `privileged_features`).
 
     Raises:
       InputError (naming the file) for features from another encoder, feature/answer/episode
@@ -190,15 +191,15 @@ def load_preference_dataset(episode_dirs: Sequence, model: RewardModelConfig = R
         episode = read_episode(d)
         t = len(episode)
         ans = read_answers(d, num_frames=t)
-        f, meta = read_features(d)
-        where = d / "features.json"
+        f, meta = read_features(d, name=features)
+        where, npy = d / f"{features}.json", d / f"{features}.npy"
         enc = meta.get("encoder")
         if enc != model.encoder:
             raise InputError(f"{where}: features were made by encoder {enc!r}, but the model expects {model.encoder!r}")
         if f.ndim != 3 or f.shape[0] != t:
-            raise InputError(f"{d / 'features.npy'}: {f.shape[0] if f.ndim else 0} feature frames for an episode of {t} frames")
+            raise InputError(f"{npy}: {f.shape[0] if f.ndim else 0} feature frames for an episode of {t} frames")
         if f.shape[1:] != (model.num_patches, model.feature_dim):
-            raise InputError(f"{d / 'features.npy'}: patch features of shape {tuple(f.shape[1:])}, the model expects "
+            raise InputError(f"{npy}: patch features of shape {tuple(f.shape[1:])}, the model expects "
                              f"({model.num_patches}, {model.feature_dim})")
         danger = ans.answers[:, 4]
         corr_ok = np.all(np.isfinite(ans.corrective), axis=-1)
@@ -214,7 +215,7 @@ def load_preference_dataset(episode_dirs: Sequence, model: RewardModelConfig = R
             chunk = frames[s:s + config.nan_check_chunk]
             finite = np.isfinite(np.asarray(f[chunk], np.float32)).reshape(len(chunk), -1).all(axis=1)
             if not finite.all():
-                raise InputError(f"{d / 'features.npy'}: NaN or inf features at frame {int(chunk[~finite][0])}")
+                raise InputError(f"{npy}: NaN or inf features at frame {int(chunk[~finite][0])}")
         feats.append(f)
         ep_idx.append(np.full(len(frames), e, np.int32))
         fr_idx.append(frames.astype(np.int32))
