@@ -27,7 +27,8 @@ from halo_jax.benchmark.presets import get_preset
 from halo_jax.benchmark.table import LADDER, METHODS, PAPER_TABLE1, SCENARIOS
 
 OURS = ("dwa", "vanp", "her_td3bc", "her_iql", "halo_td3bc", "halo_iql", "halo_dwa")
-SEEDED = ("vanp", "her_td3bc", "her_iql", "halo_td3bc", "halo_iql", "halo_dwa", "bc", "oracle_iql", "oracle_td3bc")
+SEEDED = ("vanp", "her_td3bc", "her_iql", "halo_td3bc", "halo_iql", "halo_dwa", "bc", "oracle_iql", "oracle_td3bc",
+          "privileged_iql")
 
 
 # The stage before the closed loops: the learned half ends here.

@@ -5,7 +5,10 @@
     extract    bags -> episodes (`halo_jax.data.extract.extract_bag`, the path real SCAND bags take)
     answer     the oracle answers the five questions for every frame (`annotate_extracted`)
     features   frozen patch features of every frame (`halo_jax.data.features.write_features`)
+    privileged_features  the renderer's per-patch depth and surface class of every frame, beside
+               the features (`halo_jax.sim.privileged`; the `privileged_iql` rung)
     reward     train the reward model (`halo_jax.reward.train.fit_reward`) and export its bundle
+    reward_privileged  the same training on the privileged features (the `privileged_iql` rung)
     relabel    transitions with hindsight goals, relabelled with the HALO and the HER reward
     policy_*   IQL and TD3-BC on each reward (`halo_jax.rl.train.fit_policy`), exported as bundles
     policy_vanp  VANP pre-trained and its policy trained on the same episodes (`halo_jax.benchmark.vanp_stage`)
@@ -39,10 +42,13 @@ from halo_jax.io import atomic_write_text
 
 __all__ = ["STAGES", "BenchmarkContext", "run_benchmark", "stage_done", "read_manifest", "preset_stages"]
 
-STAGES = ("simulate", "extract", "answer", "features", "reward", "relabel",
-          "policy_halo_iql", "policy_halo_td3bc", "policy_her_iql", "policy_her_td3bc",
-          "policy_bc", "policy_oracle_iql", "policy_oracle_td3bc", "policy_vanp", "evaluate", "report")
-LADDER_STAGES = {"policy_bc": "bc", "policy_oracle_iql": "oracle_iql", "policy_oracle_td3bc": "oracle_td3bc"}
+STAGES = ("simulate", "extract", "answer", "features", "privileged_features", "reward", "reward_privileged",
+          "relabel", "policy_halo_iql", "policy_halo_td3bc", "policy_her_iql", "policy_her_td3bc",
+          "policy_bc", "policy_oracle_iql", "policy_oracle_td3bc", "policy_privileged_iql", "policy_vanp",
+          "evaluate", "report")
+LADDER_STAGES = {"policy_bc": "bc", "policy_oracle_iql": "oracle_iql", "policy_oracle_td3bc": "oracle_td3bc",
+                 "privileged_features": "privileged_iql", "reward_privileged": "privileged_iql",
+                 "policy_privileged_iql": "privileged_iql"}
 MARKER_DIR = ".stages"
 MANIFEST = "manifest.json"
 PACKAGES = ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "chex", "numpy", "rosbags", "opencv-python-headless",
@@ -150,6 +156,35 @@ class BenchmarkContext:
                 bar.update(task, advance=n, rate=f"{rate:.2f} {unit}/s")
 
             yield advance
+
+
+@dataclasses.dataclass(frozen=True)
+class FeatureSource:
+    """The features a reward model and the policies on its reward read, and where their files go.
+
+    Attributes:
+      features: the feature file of every episode (`<episode>/<features>.npy`, `read_features`' name).
+      reward: the reward models' directory and bundle stem (`<reward>/seed<s>/`,
+        `bundles/<reward>_seed<s>.msgpack`).
+      relabel: the stem of each seed's relabelled transitions (`offline/<relabel>_seed<s>.npz`),
+        also the `POLICY_METHODS` data-set name of the policies on them.
+      privileged: the preset's `privileged_view` reads these features (encoder, reward model, trunk).
+    """
+
+    features: str
+    reward: str
+    relabel: str
+    privileged: bool = False
+
+    def view(self, preset):
+        """The preset whose encoder, reward model and networks read these features."""
+        return preset.privileged_view() if self.privileged else preset
+
+
+LEARNED_SOURCE = FeatureSource(features="features", reward="reward", relabel="halo")
+PRIVILEGED_SOURCE = FeatureSource(features="privileged_features", reward="reward_privileged", relabel="privileged",
+                                  privileged=True)
+SOURCES = {src.relabel: src for src in (LEARNED_SOURCE, PRIVILEGED_SOURCE)}
 
 
 @contextmanager
@@ -281,9 +316,15 @@ def stage_answer(ctx: BenchmarkContext) -> dict:
 
 
 def make_encoder(preset, weights: str | None = None):
-    """The preset's frozen encoder: `patchproj` at `image_px`, or DINOv2 from `weights`."""
+    """The preset's frozen encoder: `patchproj` at `image_px`, DINOv2 from `weights`, or the
+    `privileged` one (`BenchmarkPreset.privileged_view`: the renderer's geometry pooled per patch)."""
+    from halo_jax.benchmark.presets import PRIVILEGED_ENCODER
     from halo_jax.nn.encoders import DINOV2_ENCODERS, PATCHPROJ_ENCODERS, PatchProjConfig, PatchProjEncoder
 
+    if preset.encoder == PRIVILEGED_ENCODER:
+        from halo_jax.sim.privileged import PrivilegedConfig, PrivilegedEncoder
+
+        return PrivilegedEncoder(PrivilegedConfig(image_size=preset.image_px))
     if preset.encoder in PATCHPROJ_ENCODERS:
         return PatchProjEncoder(PatchProjConfig(image_size=preset.image_px, input_norm=PATCHPROJ_ENCODERS[preset.encoder]))
     if preset.encoder in DINOV2_ENCODERS:
@@ -319,6 +360,29 @@ def stage_features(ctx: BenchmarkContext) -> dict:
     return {"encoder": enc.name, "frames": total, "shape": list(enc.out_shape)}
 
 
+def stage_privileged_features(ctx: BenchmarkContext) -> dict:
+    """Privileged features of every frame: the renderer's per-patch depth and surface class, beside the features."""
+    from halo_jax.data.features import write_feature_array
+    from halo_jax.sim.privileged import episode_privileged_features
+
+    p = ctx.preset
+    enc = make_encoder(PRIVILEGED_SOURCE.view(p))
+    camera = p.encoder_camera
+    transform = {"name": "render_geometry", "camera": dataclasses.asdict(camera),
+                 "config": dataclasses.asdict(enc.config)}
+    info = json.loads(ctx.path("episodes", "index.json").read_text())["episodes"]
+    frames = 0
+    with ctx.bar("privileged features: episodes (renderer geometry)", len(info), "episodes") as advance:
+        for e in info:
+            d = ctx.path("episodes", e["episode"])
+            f = episode_privileged_features(d, ctx.path("bags", e["bag"]), camera, enc.config)
+            write_feature_array(d, f, enc, name=PRIVILEGED_SOURCE.features, transform=transform)
+            frames += len(f)
+            advance()
+    return {"encoder": enc.name, "file": f"{PRIVILEGED_SOURCE.features}.npy", "frames": frames,
+            "shape": list(enc.out_shape)}
+
+
 def _reward_metrics(hist: list[dict]) -> dict:
     """Train and validation top-1 / Kendall tau of the best (lowest validation loss) epoch."""
     best = min((h for h in hist if "val/loss/total" in h), key=lambda h: h["val/loss/total"], default=None)
@@ -329,20 +393,20 @@ def _reward_metrics(hist: list[dict]) -> dict:
             "val_top1": pick("val/rank/top1"), "val_kendall_tau": pick("val/rank/kendall_tau")}
 
 
-def stage_reward(ctx: BenchmarkContext) -> dict:
+def stage_reward(ctx: BenchmarkContext, source: FeatureSource = LEARNED_SOURCE) -> dict:
     """Train the reward model once per seed on the oracle's answers and export each bundle."""
     from halo_jax.export import export_reward
     from halo_jax.reward.dataset import load_preference_dataset
     from halo_jax.reward.train import fit_reward, fit_reward_two_stage, restart_config
 
-    p = ctx.preset
+    p = source.view(ctx.preset)
     cfg = p.reward
-    ds = load_preference_dataset(_episode_dirs(ctx), cfg.model, cfg.data)
+    ds = load_preference_dataset(_episode_dirs(ctx), cfg.model, cfg.data, features=source.features)
     per_seed = []
     restart = p.reward_restart
     # One model per seed: its own initialisation and batch order (the key), the same split.
     # Sequential, not vmapped: `fit_reward` is a host loop with early stopping per run.
-    with _atomic_dir(ctx.path("reward")) as tmp:
+    with _atomic_dir(ctx.path(source.reward)) as tmp:
         for i, seed in enumerate(p.seed_list):
             sub = tmp / f"seed{seed}"
             if restart is None:
@@ -369,13 +433,19 @@ def stage_reward(ctx: BenchmarkContext) -> dict:
     bundles = ctx.path("bundles")
     bundles.mkdir(exist_ok=True)
     for i, seed in enumerate(p.seed_list):
-        names = [f"reward_seed{seed}.msgpack"] + (["reward.msgpack"] if i == 0 else [])  # reward.msgpack: seed 0's
+        r = source.reward  # <r>.msgpack: seed 0's
+        names = [f"{r}_seed{seed}.msgpack"] + ([f"{r}.msgpack"] if i == 0 else [])
         for name in names:
             tmpb = bundles / f".{name}.tmp"
-            shutil.copyfile(ctx.path("reward", f"seed{seed}", "reward.msgpack"), tmpb)
+            shutil.copyfile(ctx.path(r, f"seed{seed}", "reward.msgpack"), tmpb)
             os.replace(tmpb, bundles / name)
     mean = {k: _mean_or_none([m[k] for m in per_seed]) for k in _reward_metrics([])}
     return {"frames": len(ds), "train_frames": int((~ds.is_val).sum()), "seeds": per_seed, "mean": mean}
+
+
+def stage_reward_privileged(ctx: BenchmarkContext) -> dict:
+    """Train the reward model once per seed on the privileged features (same split, answers, epochs), export."""
+    return stage_reward(ctx, PRIVILEGED_SOURCE)
 
 
 def _mean_or_none(xs):
@@ -383,10 +453,10 @@ def _mean_or_none(xs):
     return float(np.mean(xs)) if xs else None
 
 
-def _bank(ctx: BenchmarkContext):
+def _bank(ctx: BenchmarkContext, features: str = "features"):
     from halo_jax.data.features import read_features
 
-    return np.concatenate([np.asarray(read_features(d)[0]) for d in _episode_dirs(ctx)], 0)
+    return np.concatenate([np.asarray(read_features(d, name=features)[0]) for d in _episode_dirs(ctx)], 0)
 
 
 def _load_offline(ctx: BenchmarkContext, name: str, bank=None):
@@ -416,7 +486,10 @@ def _with_oracle_reward(data, frame_actions, frame_targets, weight: float, grid)
 
 
 def stage_relabel(ctx: BenchmarkContext) -> dict:
-    """Hindsight-goal transitions relabelled with each seed's HALO reward, with HER and the oracle."""
+    """Hindsight-goal transitions relabelled with each seed's HALO reward, with HER and the oracle.
+
+    The ladder's `privileged_iql` adds each seed's HALO relabelling by the reward model on the
+    privileged features (`offline/privileged_seed<s>.npz`): the same transitions, another reward."""
     import jax.numpy as jnp
 
     from halo_jax.data.episode import read_episode
@@ -428,17 +501,20 @@ def stage_relabel(ctx: BenchmarkContext) -> dict:
     p = ctx.preset
     dirs = _episode_dirs(ctx)
     episodes = [read_episode(d) for d in dirs]
-    feats = [read_features(d)[0] for d in dirs]
     oracle = any(r.startswith("oracle_") and r != "oracle_dwa" for r in p.ladder)
-    jobs = [("her", "her", None)] + [(f"halo_seed{s}", "halo", s) for s in p.seed_list]
+    sources = [LEARNED_SOURCE] + ([PRIVILEGED_SOURCE] if "privileged_iql" in p.ladder else [])
+    feats = {src.features: [read_features(d, name=src.features)[0] for d in dirs] for src in sources}
+    jobs = [("her", "her", None)] + [(f"{src.relabel}_seed{s}", src.relabel, s) for src in sources
+                                     for s in p.seed_list]
     if oracle:
         jobs.append(("oracle", "oracle", None))
     info = {}
     with _atomic_dir(ctx.path("offline")) as tmp:
         with ctx.bar("relabel: rewards", len(jobs), "rewards") as advance:
             for name, kind, seed in jobs:
-                if kind == "halo":
-                    bundle = f"bundles/reward_seed{seed}.msgpack"
+                source = SOURCES.get(kind, LEARNED_SOURCE)
+                if kind in SOURCES:
+                    bundle = f"bundles/{source.reward}_seed{seed}.msgpack"
                     score, meta = load_reward(ctx.path(bundle)).score, {"reward_bundle": bundle, "seed": seed}
                 elif kind == "oracle":
                     # The goal terms of the HALO reward, then lambda_halo x the oracle's targets
@@ -447,7 +523,8 @@ def stage_relabel(ctx: BenchmarkContext) -> dict:
                 else:
                     score, meta = None, {"reward_bundle": None}
                 rcfg = RewardConfig(kind="her" if kind == "her" else "halo")
-                data = build_offline_data(episodes, feats, p.transitions, rcfg, score=score, meta=meta)
+                data = build_offline_data(episodes, feats[source.features], p.transitions, rcfg, score=score,
+                                          meta=meta)
                 if kind == "oracle":
                     from halo_jax.benchmark.oracle import oracle_frame_targets
 
@@ -461,11 +538,12 @@ def stage_relabel(ctx: BenchmarkContext) -> dict:
     return info
 
 
-# method -> (offline data set, algorithm); 'halo' is one data set per seed. BC reads no reward:
-# it learns from the HER file's transitions (the same transitions as every other file).
+# method -> (offline data set, algorithm); 'halo' and 'privileged' (`SOURCES`) are one data set
+# per seed, over their source's feature bank. BC reads no reward: it learns from the HER file's
+# transitions (the same transitions as every other file).
 POLICY_METHODS = {"halo_iql": ("halo", "iql"), "halo_td3bc": ("halo", "td3bc"), "her_iql": ("her", "iql"),
                   "her_td3bc": ("her", "td3bc"), "bc": ("her", "bc"), "oracle_iql": ("oracle", "iql"),
-                  "oracle_td3bc": ("oracle", "td3bc")}
+                  "oracle_td3bc": ("oracle", "td3bc"), "privileged_iql": ("privileged", "iql")}
 
 
 def _policy_stage(name: str):
@@ -476,14 +554,15 @@ def _policy_stage(name: str):
         from halo_jax.rl.common import Networks
         from halo_jax.rl.train import fit_policy
 
-        p = ctx.preset
+        source = SOURCES.get(kind, LEARNED_SOURCE)
+        p = source.view(ctx.preset)
         seeds = p.seed_list
-        bank = _bank(ctx)
-        data = _load_offline(ctx, f"halo_seed{seeds[0]}" if kind == "halo" else kind, bank)
-        if kind == "halo":  # seed s learns from reward model s's relabelling of the same transitions
-            sets = [data] + [_load_offline(ctx, f"halo_seed{s}", bank) for s in seeds[1:]]
+        bank = _bank(ctx, source.features)
+        if kind in SOURCES:  # seed s learns from reward model s's relabelling of the same transitions
+            sets = [_load_offline(ctx, f"{kind}_seed{s}", bank) for s in seeds]
         else:
-            sets = [data] * len(seeds)
+            sets = [_load_offline(ctx, kind, bank)] * len(seeds)
+        data = sets[0]
         rewards = np.stack([d.train.reward for d in sets])
         grid_rewards = None if data.train.grid_rewards is None else np.stack([d.train.grid_rewards for d in sets])
         cfg = p.policy_config(algo)
@@ -516,7 +595,7 @@ def _policy_stage(name: str):
     return stage
 
 
-LEARNED = ("her_td3bc", "her_iql", "halo_td3bc", "halo_iql", "bc", "oracle_iql", "oracle_td3bc")
+LEARNED = ("her_td3bc", "her_iql", "halo_td3bc", "halo_iql", "bc", "oracle_iql", "oracle_td3bc", "privileged_iql")
 
 
 def _stacked_params(paths, read):
@@ -532,7 +611,9 @@ def _evaluate_on(ctx: BenchmarkContext, robot_name: str, worlds, encoder, key, m
     The bundles are the training robot's; on another robot the closed loop renders that robot's
     camera in the bundles' encoder view and HALO + DWA draws its masks on that rendering camera
     (`evaluate.robot_cameras`); DWA, the expert and the simulator use that robot's limits and
-    footprint."""
+    footprint. The `privileged_iql` rung's closed loop renders the geometry (depth, surface class:
+    `SimConfig.image_mode` "geometry") in place of the image and its policy encodes it with the
+    privileged encoder."""
     from halo_jax.benchmark import evaluate as E
     from halo_jax.export import read_policy_bundle, read_reward_bundle
     from halo_jax.robots import RobotConfig
@@ -571,9 +652,14 @@ def _evaluate_on(ctx: BenchmarkContext, robot_name: str, worlds, encoder, key, m
 
                 runs[m] = vanp_records(ctx, worlds, key, cam_cfg, seeds)
             elif m in LEARNED:
+                factory, cfg = learned, cam_cfg
+                if SOURCES.get(POLICY_METHODS[m][0]) is PRIVILEGED_SOURCE:
+                    view = PRIVILEGED_SOURCE.view(p)
+                    factory = E.learned_policy_factory(view.networks, make_encoder(view))
+                    cfg = dataclasses.replace(cam_cfg, image_mode="geometry")
                 params = _stacked_params([ctx.path("bundles", f"{m}_seed{s}.msgpack") for s in seeds],
                                          read_policy_bundle)
-                runs[m] = E.seed_records(*E.run_seeds(learned, params, worlds, key, cam_cfg), cam_cfg)
+                runs[m] = E.seed_records(*E.run_seeds(factory, params, worlds, key, cfg), cfg)
             else:
                 raise InputError(f"eval.methods: unknown method {m!r}")
             wall = time.perf_counter() - t0
@@ -676,7 +762,8 @@ def stage_report(ctx: BenchmarkContext) -> dict:
 
 STAGE_FUNCTIONS: dict[str, Callable[[BenchmarkContext], dict]] = {
     "simulate": stage_simulate, "extract": stage_extract, "answer": stage_answer, "features": stage_features,
-    "reward": stage_reward, "relabel": stage_relabel,
+    "privileged_features": stage_privileged_features, "reward": stage_reward,
+    "reward_privileged": stage_reward_privileged, "relabel": stage_relabel,
     **{name: _policy_stage(name) for name in STAGES if name in ("policy_" + m for m in POLICY_METHODS)},
     "policy_vanp": _vanp_stage,
     "evaluate": stage_evaluate, "report": stage_report,

@@ -44,7 +44,9 @@ __all__ = ["DriveConfig", "EvalConfig", "RewardRestart", "BenchmarkPreset", "PRE
 
 METHODS = ("dwa", "vanp", "her_td3bc", "her_iql", "halo_td3bc", "halo_iql", "halo_dwa")
 # The diagnostic ladder (`halo_jax.benchmark.table.LADDER`): rows beneath the paper's methods.
-LADDER = ("bc", "oracle_iql", "oracle_td3bc", "oracle_dwa")
+LADDER = ("bc", "oracle_iql", "oracle_td3bc", "oracle_dwa", "privileged_iql")
+# The encoder of the `privileged_iql` rung (`BenchmarkPreset.privileged_view`).
+PRIVILEGED_ENCODER = "privileged"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -269,6 +271,21 @@ class BenchmarkPreset:
     @property
     def robot_config(self) -> RobotConfig:
         return RobotConfig.preset(self.robot)
+
+    def privileged_view(self) -> "BenchmarkPreset":
+        """This preset as the `privileged_iql` rung runs it: the encoder is `privileged`, the
+        renderer's per-patch depth and surface class (`halo_jax.sim.privileged`, FEATURE_DIM
+        values per patch on the same /14 patch grid of the same `encoder_camera`), and the reward
+        model and the critics' trunk read those features. Everything else (the split, the answers,
+        the epochs, the transitions, the loops) is this preset's own."""
+        from halo_jax.sim.privileged import FEATURE_DIM
+
+        def reads(model: RewardModelConfig) -> RewardModelConfig:
+            return dataclasses.replace(model, feature_dim=FEATURE_DIM, encoder=PRIVILEGED_ENCODER)
+
+        return dataclasses.replace(self, encoder=PRIVILEGED_ENCODER,
+                                   reward=dataclasses.replace(self.reward, model=reads(self.reward.model)),
+                                   networks=dataclasses.replace(self.networks, trunk=reads(self.networks.trunk)))
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -10,9 +10,11 @@ This module picks what to show and reads the run's files; the figures are drawn 
     plots/trials_<scenario>.png         all trials of the scenario, one small map each
     heatmaps/frame_*.png       the HALO reward of a candidate grid drawn on training frames
     curves/*.png               every reward model's and every policy's training curves (VANP's:
-                               vanp_pretrain_seed<s>.png and vanp_policy_seed<s>.png per seed)
+                               vanp_pretrain_seed<s>.png and vanp_policy_seed<s>.png per seed; the
+                               privileged features' reward models: reward_privileged_seed<s>.png)
     ladder.md                  the diagnostic ladder: what each row reads, its reward model's train /
-                               validation top-1 and Kendall tau, its curves
+                               validation top-1 and Kendall tau (the learned features' and the
+                               privileged features'), its curves
     bundles/                   reward_seed<s>.msgpack and <method>_seed<s>.msgpack per seed
                                (reward.msgpack, <method>.msgpack: the first seed's)
     manifest.json              configs, seeds, versions, wall time per stage (the pipeline)
@@ -33,8 +35,11 @@ __all__ = ["write_report", "load_table", "load_tables", "summary_text"]
 _LABELS = {"dwa": "DWA (LiDAR)", "vanp": "VANP", "her_td3bc": "HER + TD3-BC", "her_iql": "HER + IQL",
            "halo_td3bc": "HALO + TD3-BC", "halo_iql": "HALO + IQL", "halo_dwa": "HALO + DWA", "bc": "BC (diag.)",
            "oracle_iql": "Oracle + IQL (diag.)",
-           "oracle_td3bc": "Oracle + TD3-BC (diag.)", "oracle_dwa": "Oracle + DWA (diag., privileged)"}
-POLICY_DIRS = ("halo_iql", "halo_td3bc", "her_iql", "her_td3bc", "bc", "oracle_iql", "oracle_td3bc")
+           "oracle_td3bc": "Oracle + TD3-BC (diag.)", "oracle_dwa": "Oracle + DWA (diag., privileged)",
+           "privileged_iql": "Privileged feat. + IQL (diag.)"}
+POLICY_DIRS = ("halo_iql", "halo_td3bc", "her_iql", "her_td3bc", "bc", "oracle_iql", "oracle_td3bc", "privileged_iql")
+# The reward models' directories: the learned one's (`reward/`) and the privileged features' rung's.
+REWARD_DIRS = ("reward", "reward_privileged")
 
 
 def _cells(table: dict) -> dict:
@@ -109,10 +114,11 @@ def _heatmaps(run: Path, out: Path, preset, n_frames: int) -> list[str]:
 
 
 def _curves(run: Path, out: Path) -> list[str]:
-    written = []
-    seeds = sorted((run / "reward").glob("seed*/curves.png"))
-    sources = [("reward", seeds[0])] if seeds else []
-    sources += [(f"reward_{p.parent.name}", p) for p in seeds]
+    written, sources = [], []
+    for stem in REWARD_DIRS:
+        seeds = sorted((run / stem).glob("seed*/curves.png"))
+        sources += [(stem, seeds[0])] if seeds else []
+        sources += [(f"{stem}_{p.parent.name}", p) for p in seeds]
     for name in POLICY_DIRS:
         sources.append((name, run / "policies" / name / "curves.png"))
     for name, src in sources:
@@ -125,9 +131,9 @@ def _curves(run: Path, out: Path) -> list[str]:
     return written + vanp_curves(run, out)
 
 
-def _reward_rows(run: Path) -> list[dict]:
+def _reward_rows(run: Path, stem: str = "reward") -> list[dict]:
     rows = []
-    for p in sorted((run / "reward").glob("seed*/summary.json")):
+    for p in sorted((run / stem).glob("seed*/summary.json")):
         rows.append(json.loads(p.read_text()))
     return rows
 
@@ -142,11 +148,11 @@ def ladder_text(run: Path, res: dict) -> str:
     and its curves."""
     from halo_jax.benchmark.table import ALL_TITLES, LADDER_READS
 
-    rew = _reward_rows(run)
+    rews = {stem: _reward_rows(run, stem) for stem in REWARD_DIRS}
     keys = ("train_top1", "train_kendall_tau", "val_top1", "val_kendall_tau")
 
-    def learned_cell(k):
-        xs = [r.get(k) for r in rew]
+    def learned_cell(k, stem="reward"):
+        xs = [r.get(k) for r in rews[stem]]
         vals = [x for x in xs if x is not None]
         if not vals:
             return "–"
@@ -163,7 +169,9 @@ def ladder_text(run: Path, res: dict) -> str:
     lines = ["# Learned path and diagnostic ladder", "",
              f"Seeds: {', '.join(str(s) for s in res.get('seeds', []))}. Reward-model metrics of the best "
              "(lowest validation loss) epoch, mean over seeds (each seed's in brackets). The oracle rows use "
-             "the reward model's targets themselves (top-1 and tau 1 by construction).", "",
+             "the reward model's targets themselves (top-1 and tau 1 by construction). The privileged "
+             "features' row: the same reward model, split, answers and epochs on what a perfect encoder "
+             "could give (the renderer's per-patch depth and surface class), the encoder's ceiling.", "",
              "| Row | Reads at test time | Reward | Train top-1 | Train tau | Val top-1 | Val tau | Curves |",
              "|" + "---|" * 8]
     for m in res["methods"]:
@@ -173,6 +181,9 @@ def ladder_text(run: Path, res: dict) -> str:
             reward, cells = "learned (one model per seed)", [learned_cell(k) for k in keys]
         elif m in oracle:
             reward, cells = "oracle's targets", ["1 (exact)"] * 4
+        elif m == "privileged_iql":
+            reward = "learned on the privileged features (one model per seed)"
+            cells = [learned_cell(k, "reward_privileged") for k in keys]
         elif m == "bc":
             reward, cells = "none", ["–"] * 4
         elif m == "vanp":
@@ -183,6 +194,8 @@ def ladder_text(run: Path, res: dict) -> str:
             reward, cells = "none (DWA costs)", ["–"] * 4
         curve = f"curves/{m}.png" if (run / "curves" / f"{m}.png").exists() else (
             "curves/reward_seed*.png" if m == "halo_dwa" else "–")
+        if m == "privileged_iql" and rews["reward_privileged"]:
+            curve += ", curves/reward_privileged_seed*.png"
         lines.append(f"| {ALL_TITLES.get(m, m)} | {reads.get(m, '–')} | {reward} | " + " | ".join(cells)
                      + f" | {curve} |")
     return "\n".join(lines) + "\n"

@@ -35,18 +35,21 @@ METHOD_TITLES = {
 
 # The diagnostic ladder: our rows, never the paper's methods, shown in their own block beneath
 # them. Each says what it reads at test time (and what its training reward was).
-LADDER = ("bc", "oracle_iql", "oracle_td3bc", "oracle_dwa")
+LADDER = ("bc", "oracle_iql", "oracle_td3bc", "oracle_dwa", "privileged_iql")
 LADDER_TITLES = {
     "bc": "BC (diagnostic)",
     "oracle_iql": "Oracle reward + IQL (diagnostic)",
     "oracle_td3bc": "Oracle reward + TD3-BC (diagnostic)",
     "oracle_dwa": "Oracle + DWA (diagnostic)",
+    "privileged_iql": "Privileged features + IQL (diagnostic)",
 }
 LADDER_READS = {
     "bc": "camera + goal; trained on the recorded actions, no reward",
     "oracle_iql": "camera + goal; trained on the oracle's preference targets as the reward",
     "oracle_td3bc": "camera + goal; trained on the oracle's preference targets as the reward",
     "oracle_dwa": "PRIVILEGED world state (the oracle answers live) + goal; no camera, no LiDAR",
+    "privileged_iql": "PRIVILEGED state: the renderer's per-patch depth and surface class (a perfect encoder) + "
+                      "goal; trained on the HALO reward of a reward model learned on those features",
 }
 ALL_TITLES = {**METHOD_TITLES, **LADDER_TITLES}
 
