@@ -487,6 +487,28 @@ def test_run_refuses_another_configuration(tiny_run):
         run_benchmark(get_preset("demo"), out, progress=False, log=lambda s: None)
 
 
+def test_cli_ladder_picks_the_rows_and_the_run_is_its_own(tiny_run, bad_input, tmp_path):
+    from halo_jax.cli import build_parser
+    from halo_jax.commands.benchmark import preset_from_args
+    from halo_jax.errors import InputError
+
+    def preset(*argv):
+        return preset_from_args(build_parser().parse_args(["benchmark", *argv]))
+
+    assert preset("--preset", "demo").ladder == get_preset("demo").ladder == ("bc", "oracle_iql")
+    p = preset("--preset", "demo", "--ladder", "bc, privileged_iql")
+    assert p.ladder == ("bc", "privileged_iql") and p.name == "demo"
+    assert dataclasses.replace(p, ladder=get_preset("demo").ladder) == get_preset("demo")  # nothing else changes
+    assert preset("--preset", "tiny", "--ladder", "").ladder == ()
+    # The tiny run's directory holds every rung: a run with another ladder is refused before any work.
+    out, _, _ = tiny_run
+    with pytest.raises(InputError, match="another configuration"):
+        run_benchmark(preset("--preset", "tiny", "--ladder", "bc"), out, progress=False, log=lambda s: None)
+    for value, match in (("bc,nope", r"--ladder: unknown rung 'nope'"), ("bc,bc", r"--ladder: a rung given twice")):
+        bad_input.check(["benchmark", "--preset", "tiny", "--ladder", value, "--out", tmp_path / "r"],
+                        outputs=[tmp_path / "r"], match=match)
+
+
 # ----------------------------------------------------------------------------- CLI bad input
 
 

@@ -16,21 +16,43 @@ def register(sub) -> None:
                     "and manifest.json into --out. Rerunning with the same --out resumes: finished stages "
                     "are skipped.")
     p.add_argument("--preset", default="demo", choices=PRESET_NAMES,
-                   help="sizes of every stage: demo (make demo; 3 seeds, BC and oracle-DWA diagnostics), standard (5 "
-                        "seeds, more drives and updates, every diagnostic), paper (the paper's sizes, DINOv2 "
+                   help="sizes of every stage: demo (make demo; 3 seeds, the BC and oracle-reward IQL diagnostics), "
+                        "standard (5 seeds, more drives and updates, every diagnostic), paper (the paper's sizes, DINOv2 "
                         "ViT-S/14; needs --weights), tiny (the test suite); see docs/benchmark.md for their times")
     p.add_argument("--out", default=None, help="run directory (default results/<preset>)")
+    p.add_argument("--ladder", default=None, metavar="RUNG,...",
+                   help="the diagnostic rows to run in place of the preset's, comma-separated (bc, oracle_iql, "
+                        "oracle_td3bc, oracle_dwa, privileged_iql; '' for none); the run's configuration "
+                        "records them, so its --out is its own")
     p.add_argument("--weights", default=None,
                    help="DINOv2 weights file (.pth or model.safetensors) for the paper preset")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
-    from halo_jax.benchmark.pipeline import run_benchmark
-    from halo_jax.benchmark.presets import get_preset
+def preset_from_args(args):
+    """The preset `--preset` names, with `--ladder`'s rows when given (checked by the preset)."""
+    import dataclasses
+
+    from halo_jax.benchmark.presets import LADDER, get_preset
+    from halo_jax.errors import InputError
 
     preset = get_preset(args.preset)
+    if args.ladder is not None:
+        rungs = tuple(r.strip() for r in args.ladder.split(",") if r.strip())
+        for rung in rungs:
+            if rung not in LADDER:
+                raise InputError(f"--ladder: unknown rung {rung!r}; expected some of {', '.join(LADDER)}")
+        if len(set(rungs)) != len(rungs):
+            raise InputError(f"--ladder: a rung given twice in {args.ladder!r}")
+        preset = dataclasses.replace(preset, ladder=rungs)
+    return preset
+
+
+def run(args) -> int:
+    from halo_jax.benchmark.pipeline import run_benchmark
+
+    preset = preset_from_args(args)
     out = args.out or f"results/{preset.name}"
     run_benchmark(preset, out, weights=args.weights, progress=not args.no_progress)
     return 0
