@@ -305,13 +305,15 @@ def train_data() -> TrainingData:
 # share no compiled program worth keeping in one process), so both workers can take them. A module
 # missing from the list runs after the listed ones, in file order.
 HEAVIEST_FIRST = (
-    "test_benchmark_seeds.py", "test_reward_two_stage.py", "test_vanp.py", "test_benchmark_pipeline.py",
-    "test_robot_ros.py", "test_rl_losses.py", "test_rl_options.py", "test_export.py", "test_sim_expert.py",
-    "test_reward_sweep.py", "test_reward_learning.py", "test_sim_speed.py", "test_reward_model.py",
-    "test_reward_train.py", "test_reward_diagnostics.py", "test_readme.py", "test_sim_privileged.py",
-    "test_rl_train.py", "test_planning_costs.py", "test_cpu_kernels.py", "test_sim_loop.py", "test_robot_vanp.py",
-    "test_cli.py", "test_sim_record.py", "test_dinov2_weights.py", "test_data_concurrency.py", "test_sim_render.py",
-    "test_dwa.py", "test_viz_actions.py", "test_losses.py",
+    "test_benchmark_pipeline.py", "test_benchmark_seeds.py", "test_reward_train.py", "test_vanp.py",
+    "test_readme.py", "test_robot_ros.py", "test_reward_two_stage.py", "test_rl_losses.py", "test_rl_train.py",
+    "test_sim_expert.py", "test_reward_learning.py", "test_reward_sweep.py", "test_benchmark_privileged.py",
+    "test_export.py", "test_sim_speed.py", "test_cli.py", "test_annotate_browser.py", "test_sim_loop.py",
+    "test_reward_diagnostics.py", "test_rl_options.py", "test_sim_privileged.py", "test_data_concurrency.py",
+    "test_cpu_kernels.py", "test_annotate_signals.py", "test_reward_model.py", "test_experiments_learned_path.py",
+    "test_sim_record.py", "test_robot_vanp.py", "test_dinov2_weights.py", "test_bad_inputs_train.py",
+    "test_robots.py", "test_planning_costs.py", "test_preferences.py", "test_reward_dataset.py",
+    "test_sim_render.py", "test_dwa.py", "test_viz_actions.py", "test_losses.py",
 )
 SPLIT = frozenset({"test_readme.py", "test_rl_losses.py", "test_reward_sweep.py", "test_benchmark_seeds.py"})
 

@@ -489,11 +489,11 @@ def test_run_refuses_another_configuration(tiny_run):
 
 def test_cli_ladder_picks_the_rows_and_the_run_is_its_own(tiny_run, bad_input, tmp_path):
     from halo_jax.cli import build_parser
-    from halo_jax.commands.benchmark import preset_from_args
+    from halo_jax.commands.benchmark import benchmark_preset
     from halo_jax.errors import InputError
 
     def preset(*argv):
-        return preset_from_args(build_parser().parse_args(["benchmark", *argv]))
+        return benchmark_preset(build_parser().parse_args(["benchmark", *argv]))
 
     assert preset("--preset", "demo").ladder == get_preset("demo").ladder == ("bc", "oracle_iql")
     p = preset("--preset", "demo", "--ladder", "bc, privileged_iql")

@@ -30,7 +30,7 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def preset_from_args(args):
+def benchmark_preset(args):
     """The preset `--preset` names, with `--ladder`'s rows when given (checked by the preset)."""
     import dataclasses
 
@@ -52,7 +52,7 @@ def preset_from_args(args):
 def run(args) -> int:
     from halo_jax.benchmark.pipeline import run_benchmark
 
-    preset = preset_from_args(args)
+    preset = benchmark_preset(args)
     out = args.out or f"results/{preset.name}"
     run_benchmark(preset, out, weights=args.weights, progress=not args.no_progress)
     return 0
