@@ -31,7 +31,7 @@ def register(sub) -> None:
 
 
 def benchmark_preset(args):
-    """The preset `--preset` names, with `--ladder`'s rows when given (checked by the preset)."""
+    """The preset `--preset` names, with `--ladder`'s rows in place of its own (unknown or repeated rungs refused)."""
     import dataclasses
 
     from halo_jax.benchmark.presets import LADDER, get_preset
