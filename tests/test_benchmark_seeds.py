@@ -173,5 +173,7 @@ def test_preset_seeds_and_ladder_fields():
     assert "policy_bc" not in preset_stages(bare) and "policy_halo_iql" in preset_stages(bare)
     with pytest.raises(InputError, match="ladder"):
         dataclasses.replace(tiny, ladder=("priv_iql_typo",))
+    with pytest.raises(InputError, match="ladder: a rung given twice"):
+        dataclasses.replace(tiny, ladder=("bc", "oracle_dwa", "bc"))
     with pytest.raises(InputError, match="seeds"):
         dataclasses.replace(tiny, seeds=0)

@@ -235,6 +235,8 @@ class BenchmarkPreset:
         for rung in self.ladder:
             if rung not in LADDER:
                 raise InputError(f"ladder: unknown rung {rung!r}; expected some of {', '.join(LADDER)}")
+        if len(set(self.ladder)) != len(self.ladder):  # each rung is one row and one set of stages
+            raise InputError(f"ladder: a rung given twice in {', '.join(self.ladder)}")
 
     @property
     def seed_list(self) -> tuple[int, ...]:

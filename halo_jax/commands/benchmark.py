@@ -34,18 +34,16 @@ def benchmark_preset(args):
     """The preset `--preset` names, with `--ladder`'s rows in place of its own (unknown or repeated rungs refused)."""
     import dataclasses
 
-    from halo_jax.benchmark.presets import LADDER, get_preset
+    from halo_jax.benchmark.presets import get_preset
     from halo_jax.errors import InputError
 
     preset = get_preset(args.preset)
     if args.ladder is not None:
         rungs = tuple(r.strip() for r in args.ladder.split(",") if r.strip())
-        for rung in rungs:
-            if rung not in LADDER:
-                raise InputError(f"--ladder: unknown rung {rung!r}; expected some of {', '.join(LADDER)}")
-        if len(set(rungs)) != len(rungs):
-            raise InputError(f"--ladder: a rung given twice in {args.ladder!r}")
-        preset = dataclasses.replace(preset, ladder=rungs)
+        try:  # the preset checks its rungs; its message names the field, the flag's is the same
+            preset = dataclasses.replace(preset, ladder=rungs)
+        except InputError as err:
+            raise InputError(f"--{err}") from None
     return preset
 
 
