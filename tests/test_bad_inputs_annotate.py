@@ -280,6 +280,7 @@ BUNDLE_CASES = [
     ("head-hidden-strings", _field("model", "head_hidden", ["a"]), r"model\.head_hidden\[0\]: expected an integer"),
     ("mask-hw-three", _field("model", "mask_hw", [32, 32, 1]), r"model\.mask_hw: expected 2 values, got 3"),
     ("heads-not-dividing", _field("model", "num_heads", 3), r"model: d_model=16 is not divisible by num_heads=3"),
+    ("aggregation-unknown", _field("model", "aggregation", "sum"), r"model: aggregation 'sum' is not one of"),
     ("camera-fx-string", _field("camera", "fx", "wide"), r"camera\.fx: expected a number, got 'wide'"),
     ("camera-missing-field", _field("camera", "fy", _DELETE), r"camera\.fy: missing"),
     ("camera-width-nan", _field("camera", "width", float("nan")), r"camera\.width: expected an integer"),

@@ -1,6 +1,7 @@
 """Reward bundle: identical rewards after the round trip, a loader free of training code and orbax,
 and the train-reward -> export-reward -> show-reward command chain with its bad-input errors."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -38,6 +39,26 @@ def test_round_trip_gives_identical_rewards(tmp_path, model_params):
     want = jax.jit(lambda p, f, a: RewardModel(TINY).apply({"params": p}, f, a, train=False))(params, f, a)
     np.testing.assert_array_equal(np.asarray(scorer.score(f, a)), np.asarray(want))
     np.testing.assert_allclose(np.asarray(scorer(f[0], a[0])), np.asarray(want[0]), rtol=1e-5)  # batch of 1: another program
+
+
+def test_bundle_without_aggregation_field_keeps_the_weighted_mean(tmp_path, model_params):
+    """Bundles written before `RewardModelConfig.aggregation` existed load with the pooling they
+    were trained with; a bundle that names the other pooling scores with it."""
+    import msgpack
+
+    params, f, a = model_params
+    path = export_reward(tmp_path / "r.msgpack", params, TINY)
+    raw = msgpack.unpackb(path.read_bytes(), raw=False)
+    del raw["model"]["aggregation"]
+    old = tmp_path / "old.msgpack"
+    old.write_bytes(msgpack.packb(raw, use_bin_type=True))
+    assert read_reward_bundle(old)["model"].aggregation == "weighted_mean"
+    np.testing.assert_array_equal(np.asarray(load_reward(old).score(f, a)), np.asarray(load_reward(path).score(f, a)))
+    mod = dataclasses.replace(TINY, aggregation="modulated_mean")
+    scorer = load_reward(export_reward(tmp_path / "m.msgpack", params, mod))
+    want = jax.jit(lambda p, f, a: RewardModel(mod).apply({"params": p}, f, a, train=False))(params, f, a)
+    np.testing.assert_array_equal(np.asarray(scorer.score(f, a)), np.asarray(want))
+    assert not np.allclose(np.asarray(want), np.asarray(load_reward(path).score(f, a)))
 
 
 def test_loader_needs_no_training_code(tmp_path, model_params):

@@ -146,6 +146,18 @@ def test_aggregation_matches_numpy_loop():
                 den += w[b, a, p]
             ref[b, a] = num / (den + 1e-6)
     np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-6)
+    # 'modulated_mean': the element-wise modulated patches averaged uniformly over the 5 patches.
+    got = np.asarray(aggregate(jnp.asarray(w), jnp.asarray(f), 1e-6, "modulated_mean"))
+    np.testing.assert_allclose(got, np.einsum("bap,bpd->bad", w, f) / 5.0, rtol=1e-5, atol=1e-6)
+    # Doubling every weight doubles the modulated mean and leaves the weighted mean alone.
+    two = np.asarray(aggregate(jnp.asarray(2 * w), jnp.asarray(f), 1e-6, "modulated_mean"))
+    np.testing.assert_allclose(two, 2 * got, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(aggregate(jnp.asarray(2 * w[:1]), jnp.asarray(f[:1]), 1e-6)),
+                               ref[:1], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="aggregation"):
+        aggregate(jnp.asarray(w), jnp.asarray(f), 1e-6, "sum")
+    with pytest.raises(ValueError, match="aggregation 'sum' is not one of"):
+        RewardModelConfig(aggregation="sum")
 
 
 def test_transformer_shared_across_actions_and_masks_in_graph(tiny_params):

@@ -237,7 +237,7 @@ class QNetwork(nn.Module):
         if masks is None:
             masks = self.masks(actions)
         w = self.mask_cnn(masks.reshape((b * a,) + masks.shape[2:])).reshape(b, a, p)
-        h = aggregate(w, tokens, c.trunk.agg_eps)  # (B, A, d)
+        h = aggregate(w, tokens, c.trunk.agg_eps, c.trunk.aggregation)  # (B, A, d)
         g = jnp.broadcast_to(goal_embedding(goal, c.goal_scale_m)[:, None, :], (b, a, 3))
         parts = [h, g] + ([actions.astype(jnp.float32)] if c.q_action_input else [])
         h = jnp.concatenate(parts, axis=-1)

@@ -69,6 +69,9 @@ class ActionGridConfig:
         return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in names})
 
 
+AGGREGATIONS = ("weighted_mean", "modulated_mean")
+
+
 @dataclasses.dataclass(frozen=True)
 class RewardModelConfig:
     """Shapes and constants of the reward model (static: changing one recompiles).
@@ -104,6 +107,12 @@ class RewardModelConfig:
         aggregated feature f (ours: False = the paper's head on f alone). The head then sees the
         action's geometry directly instead of only through the mask-weighted mean of the patch
         features, in which a one-step change of speed moves f very little.
+      aggregation: how the mask CNN's weights W pool the patch features into f (`aggregate`).
+        'weighted_mean' (ours, the default, and every bundle written before the field existed):
+        f = Σ W F / (Σ W + ε). 'modulated_mean' (ours; the benchmark presets use it): the patches
+        multiplied element-wise by W, then averaged, f = Σ W F / N_p, the paper's "modulate ...
+        via element-wise multiplication" followed by the policy's uniform average. The paper
+        does not say which; the second keeps how much of the view the path covers in f.
     """
 
     num_patches: int = 256
@@ -125,6 +134,7 @@ class RewardModelConfig:
     robot_width_m: float = 0.6
     encoder: str = "dinov2_vits14"
     head_action_input: bool = False
+    aggregation: str = "weighted_mean"
 
     def __post_init__(self):
         object.__setattr__(self, "head_hidden", tuple(int(h) for h in self.head_hidden))
@@ -135,6 +145,8 @@ class RewardModelConfig:
             raise ValueError(f"mask_hw {self.mask_hw} pools to {grid} weights, not num_patches={self.num_patches}")
         if self.d_model % self.num_heads:
             raise ValueError(f"d_model={self.d_model} is not divisible by num_heads={self.num_heads}")
+        if self.aggregation not in AGGREGATIONS:
+            raise ValueError(f"aggregation {self.aggregation!r} is not one of {', '.join(AGGREGATIONS)}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -214,9 +226,19 @@ class MaskCNN(nn.Module):
         return jax.nn.sigmoid(x[..., 0])
 
 
-def aggregate(weights, features, eps: float = 1e-6):
-    """f_a = Σ_p W_ap F_p / (Σ_p W_ap + eps): weights (B, A, P), features (B, P, d) -> (B, A, d)."""
+def aggregate(weights, features, eps: float = 1e-6, mode: str = "weighted_mean"):
+    """The action's feature f_a from its patch weights: weights (B, A, P), features (B, P, d) -> (B, A, d).
+
+    'weighted_mean': f_a = Σ_p W_ap F_p / (Σ_p W_ap + eps), a convex combination of patch features
+    (the mask's area cancels out). 'modulated_mean': f_a = (1/P) Σ_p W_ap F_p, the patches modulated
+    element-wise by W then averaged uniformly, as the policy averages unmodulated patches; f_a then
+    also carries how much of the view the trajectory covers.
+    """
+    if mode not in AGGREGATIONS:
+        raise ValueError(f"aggregation: {mode!r} is not one of {AGGREGATIONS}")
     num = jnp.einsum("bap,bpd->bad", weights, features)
+    if mode == "modulated_mean":
+        return num / weights.shape[-1]
     return num / (jnp.sum(weights, axis=-1, keepdims=True) + eps)
 
 
@@ -257,7 +279,7 @@ class RewardModel(nn.Module):
         masks = self.masks(actions)  # (B, A, h, w)
         w = MaskCNN(c.cnn_channels, name="mask_cnn")(masks.reshape((b * a,) + masks.shape[2:]))
         w = w.reshape(b, a, p)
-        f = aggregate(w, x, c.agg_eps)  # (B, A, d)
+        f = aggregate(w, x, c.agg_eps, c.aggregation)  # (B, A, d)
 
         h = f
         if c.head_action_input:

@@ -65,6 +65,8 @@ CLASS_LABELS: dict[str, Label] = {
                                      "three-second trajectories"),
     "RewardModelConfig.robot_width_m": _ours("not given; 0.6 m, about a Jackal's / Spot's body"),
     "RewardModelConfig.encoder": _paper("Sec. 4.5: frozen DINOv2; ViT-S/14 from d_e = 384"),
+    "RewardModelConfig.aggregation": _ours("'weighted_mean': the paper modulates the patches by W element-wise and "
+                                           "does not say how they are pooled"),
     "RewardModelConfig.head_action_input": _ours("off: the paper's head reads only the aggregated features; "
                                                  "an option for diagnostics"),
     # --- the preset itself
@@ -126,7 +128,7 @@ CLASS_LABELS: dict[str, Label] = {
     "LossWeights.focal": _paper(f"lambda_3 = 0.05, {T4}"),
     "LossWeights.diversity_c": _ours("c of the diversity hinge is not given; 0.5"),
     "LossWeights.focal_gamma": _ours("gamma of the focal term is not given; 2, as in focal losses"),
-    "LossWeights.pl_ties": _ours("off: Eq. 6 orders tied actions by the ranking; an option for diagnostics"),
+    "LossWeights.pl_ties": _ours("on: equally preferred actions are one tied group in Eq. 6 (Breslow), not ordered by grid index"),
     # --- offline RL
     "TransitionConfig.robot": _ours("SCAND's wheeled robot normalises the actions"),
     "TransitionConfig.goal_distance_mean_m": _ours("hindsight goals are not described; 10 m"),
@@ -213,6 +215,9 @@ PATH_LABELS: dict[str, Label] = {
     "drives.expert_drives": _ours("enough simulated drives for the paper-sized models"),
     "drives.danger_drives": _ours("stand-ins for Sec. 4.1's truncated unsafe drives; the count is ours"),
     "drives.max_steps": _ours("60 s drives at 5 Hz"),
+    "reward.model.aggregation": _ours("'modulated_mean': the patches modulated element-wise by W, then averaged "
+                                      "uniformly; the paper does not say how they are pooled"),
+    "networks.trunk.aggregation": _ours("the critics pool the patches as the preset's reward model does"),
     "networks.trunk.transformer_dropout": _ours("the critics run deterministic, as CORL's (no dropout)"),
     "networks.trunk.head_dropout": _ours("the critics run deterministic, as CORL's (no dropout)"),
     "td3bc.algo": _paper("TD3-BC, Sec. 5.1 and appendix Policy Training"),
