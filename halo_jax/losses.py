@@ -40,7 +40,8 @@ class LossWeights:
       focal_gamma: gamma of the focal term (paper: unspecified; ours: 2.0 as in focal losses).
       pl_ties: treat actions of equal preference (equal targets) as tied in the Plackett-Luce
         term (Breslow's rule, `tie_group_starts`) instead of in the ranking's index order (paper:
-        unspecified; ours: False = the ranking as given).
+        unspecified; ours: True. False fits the ranking as given, which orders every tie by grid
+        index, so the slower of two equally preferred speeds is asked to score higher).
     """
 
     diversity: float = 2.0
@@ -48,7 +49,7 @@ class LossWeights:
     focal: float = 0.05
     diversity_c: float = flax.struct.field(pytree_node=False, default=0.5)
     focal_gamma: float = flax.struct.field(pytree_node=False, default=2.0)
-    pl_ties: bool = flax.struct.field(pytree_node=False, default=False)
+    pl_ties: bool = flax.struct.field(pytree_node=False, default=True)
 
 
 def tie_group_starts(targets, ranking, tol: float = 1e-4) -> jnp.ndarray:

@@ -50,13 +50,13 @@ def test_tie_groups_and_tie_aware_pl_against_brute_force():
         jnp.asarray(x), rk)[0]), rel=1e-3)
 
 
-def test_halo_loss_uses_ties_only_when_asked():
+def test_halo_loss_ties_by_default_and_index_order_when_asked():
     rng = np.random.default_rng(0)
     refs = np.array([[0.9, 0.0], [0.6, 0.24]])
     acts, ranks, targets = preference_targets(refs, np.ones((2, 5), bool) & (np.arange(5) < 4))  # all yes
     r = jnp.asarray(rng.normal(size=(2, 25)), jnp.float32)
-    plain, info = halo_loss(r, acts, ranks, targets, LossWeights())
-    tied, info_t = halo_loss(r, acts, ranks, targets, LossWeights(pl_ties=True))
+    plain, info = halo_loss(r, acts, ranks, targets, LossWeights(pl_ties=False))
+    tied, info_t = halo_loss(r, acts, ranks, targets, LossWeights())
     starts = tie_group_starts(targets, ranks)
     # All-yes frames: the four one-step neighbours tie (one group after the reference).
     np.testing.assert_array_equal(np.asarray(starts)[:, :5], [[0, 1, 1, 1, 1]] * 2)

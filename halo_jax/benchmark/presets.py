@@ -294,8 +294,12 @@ class BenchmarkPreset:
 
 
 def _model(image_px: int, encoder: str, *, feature_dim: int = 384, **kw) -> RewardModelConfig:
-    """A reward-model config whose patch grid and mask grid match an `image_px` input of /14 patches."""
+    """A reward-model config whose patch grid and mask grid match an `image_px` input of /14 patches.
+
+    Every preset pools the patches with the 'modulated_mean' aggregation (ours): on the demo's
+    data it raised validation top-1 on each of three seeds (0.51 -> 0.55 mean, docs/reward.md)."""
     grid = image_px // 14
+    kw.setdefault("aggregation", "modulated_mean")
     # resize_short: DINOv2's 256 / 224 ratio, the preset's resize_px (the camera-consistency test checks it).
     return RewardModelConfig(num_patches=grid * grid, feature_dim=feature_dim, mask_hw=(2 * grid, 2 * grid),
                              image_size=image_px, resize_short=int(round(image_px * 256 / 224)), encoder=encoder,
@@ -352,7 +356,10 @@ def _demo() -> BenchmarkPreset:
         extract=ExtractConfig(rate_hz=5.0, gap_s=0.5),
         # 12 epochs: the warm-up and one cosine cycle, so the S = 3 reward models fit the budget;
         # one stage only (no `reward_restart`): a restart would add a second run per seed.
-        reward=RewardTrainConfig(model=model, data=DatasetConfig(val_fraction=0.2, seed=0), batch_size=128,
+        # Batches of 16 frames: 12 epochs of the demo's ~2200 training frames are then ~1600
+        # updates for the same compute as 200 at 128, and 128 left the models under-trained
+        # (validation top-1 0.10 against 0.51 over three seeds, docs/reward.md).
+        reward=RewardTrainConfig(model=model, data=DatasetConfig(val_fraction=0.2, seed=0), batch_size=16,
                                  epochs=12, warmup_epochs=2, t0_epochs=10, patience_epochs=12, eval_batch_size=256,
                                  checkpoint_every=100_000, plot_every=4, learning_rate=1e-3),
         transitions=TransitionConfig(robot="jackal", seed=0),
