@@ -1,8 +1,8 @@
 """Reward-model experiments on a finished benchmark run: one variable at a time, over seeds.
 
-    .venv/bin/python experiments/reward_experiments.py ceilings --run RUN_DIR [--preset demo]
+    .venv/bin/python experiments/reward_experiments.py ceilings --run RUN_DIR [--preset demo] [--privileged]
     .venv/bin/python experiments/reward_experiments.py train --run RUN_DIR [--preset demo] \
-        --name lr3e-3 --set '{"learning_rate": 3e-3}' [--seeds 0,1] [--out results.jsonl]
+        --name lr3e-3 --set '{"learning_rate": 3e-3}' [--seeds 0,1] [--out results.jsonl] [--privileged]
 
 `ceilings` prints what the data allow (`halo_jax.reward.diagnostics.ceilings`: the oracle's
 targets as scores, the mask ceiling, the image-blind prior, a kNN probe of the features).
@@ -11,6 +11,8 @@ targets as scores, the mask ceiling, the image-blind prior, a kNN probe of the f
 (`jax.jit(jax.vmap(make_reward_train(...)))`), and appends one JSON line per call: per seed the
 train and validation top-1 and Kendall tau at the epoch of the best validation loss, that epoch,
 the best validation top-1 of any epoch, and the CPU and wall seconds of the whole call.
+`--privileged` reads the run's privileged features (a run with the `privileged_iql` rung) with the
+preset's reward model on them, as that rung's stage does.
 """
 
 from __future__ import annotations
@@ -23,14 +25,17 @@ import time
 from pathlib import Path
 
 
-def _dataset(run: Path, preset: str, overrides: dict):
+def _dataset(run: Path, preset: str, overrides: dict, privileged: bool = False):
+    from halo_jax.benchmark.pipeline import LEARNED_SOURCE, PRIVILEGED_SOURCE
     from halo_jax.benchmark.presets import PRESETS
     from halo_jax.errors import InputError
     from halo_jax.reward.dataset import load_preference_dataset
 
     if preset not in PRESETS:
         raise InputError(f"--preset: {preset!r} is not one of {sorted(PRESETS)}")
-    cfg = PRESETS[preset]().reward
+    p = PRESETS[preset]()
+    source = PRIVILEGED_SOURCE if privileged else LEARNED_SOURCE
+    cfg = (p.privileged_view() if privileged else p).reward
     overrides = dict(overrides)
     model = overrides.pop("model", {})
     loss = overrides.pop("loss", {})
@@ -43,13 +48,13 @@ def _dataset(run: Path, preset: str, overrides: dict):
     if not episodes.is_dir():
         raise InputError(f"--run: {episodes} is not a directory (a finished benchmark run's episodes)")
     dirs = sorted(p for p in episodes.iterdir() if p.is_dir() and not p.name.startswith("."))  # .halo-extract: the extractor's state
-    return cfg, load_preference_dataset(dirs, cfg.model, cfg.data)
+    return cfg, load_preference_dataset(dirs, cfg.model, cfg.data, features=source.features)
 
 
 def ceilings_cmd(args) -> dict:
     from halo_jax.reward.diagnostics import ceilings
 
-    cfg, ds = _dataset(Path(args.run), args.preset, {})
+    cfg, ds = _dataset(Path(args.run), args.preset, {}, args.privileged)
     return {"run": args.run, "preset": args.preset, **ceilings(ds, cfg, k=args.k)}
 
 
@@ -68,7 +73,7 @@ def train_cmd(args) -> dict:
         raise InputError(f"--set / --seeds: {err}") from None
     if not isinstance(overrides, dict) or not seeds:
         raise InputError("--set: expected a JSON object; --seeds: at least one seed")
-    cfg, ds = _dataset(Path(args.run), args.preset, overrides)
+    cfg, ds = _dataset(Path(args.run), args.preset, overrides, args.privileged)
     train = make_reward_train(cfg, ds)
     hp = default_reward_hparams(cfg)
     keys = jnp.stack([jax.random.fold_in(jax.random.key(cfg.data.seed), s) for s in seeds])
@@ -87,8 +92,8 @@ def train_cmd(args) -> dict:
             row[name] = round(float(hist[key][i][best]), 3)
         per.append(row)
     mean = {k: round(float(np.mean([r[k] for r in per])), 3) for k in per[0] if k != "seed"}
-    return {"name": args.name, "preset": args.preset, "set": overrides, "seeds": seeds, "cpu_s": round(cpu, 1),
-            "wall_s": round(wall, 1), "mean": mean, "per_seed": per}
+    return {"name": args.name, "preset": args.preset, "privileged": args.privileged, "set": overrides, "seeds": seeds,
+            "cpu_s": round(cpu, 1), "wall_s": round(wall, 1), "mean": mean, "per_seed": per}
 
 
 def main(argv=None) -> int:
@@ -101,6 +106,8 @@ def main(argv=None) -> int:
         s.add_argument("--run", required=True, help="a finished benchmark run directory (with episodes/)")
         s.add_argument("--preset", default="demo", help="preset whose reward config is the starting point")
         s.add_argument("--out", default=None, help="JSONL file to append the result to (default: stdout only)")
+        s.add_argument("--privileged", action="store_true",
+                       help="read the run's privileged features (the privileged rung's), not the encoder's")
         if name == "ceilings":
             s.add_argument("--k", type=int, default=20, help="neighbours of the kNN probe (ours: 20)")
         else:
