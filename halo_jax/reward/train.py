@@ -93,7 +93,7 @@ class RewardTrainConfig:
         chunk's activations in memory instead of the batch's, which on CPU avoids re-faulting a
         1.8 GB buffer per step (~20% faster at B = 64). Each chunk draws its own dropout masks.
       prefetch: batches the streamed path's host thread keeps ready (ours: 2).
-      plot_every: epochs between redraws of curves.png (ours: 10; always at the end).
+      plot_every: epochs between redraws of curves.png (ours: 10; at the end too, unless the last epoch redrew it).
       init_from: run directory of a finished reward run whose best validation parameters this
         run starts from, with a fresh optimiser and schedule (the appendix's two-stage training:
         a warm-up phase, then a restart at a lower learning rate; ours: None = fresh parameters).
@@ -743,6 +743,7 @@ def fit_reward(config: RewardTrainConfig, dataset: PreferenceDataset, out_dir, *
 
     start, t_start, hooked = int(state.step), time.perf_counter(), False
     stopped = bool(state.stopped)
+    plotted = None  # len(history) when curves.png was last drawn by this call
     with progress_bar("train-reward", total_steps, start, "steps", progress) as update:
         epoch = start // spe
         while epoch < config.epochs and not (stopped or hooked):
@@ -764,6 +765,7 @@ def fit_reward(config: RewardTrainConfig, dataset: PreferenceDataset, out_dir, *
                     run.write_metrics(history)
                     if (epoch + 1) % config.plot_every == 0:
                         _plot_stages(before, history, run.curves_path)
+                        plotted = len(history)
                     acc, acc_steps = zero_acc, 0
                     stopped = bool(state.stopped)
                     update(done, f"epoch {epoch + 1} val {float(out['val/loss/total' if n_val else 'train/loss/total']):.4f}")
@@ -774,6 +776,7 @@ def fit_reward(config: RewardTrainConfig, dataset: PreferenceDataset, out_dir, *
             epoch += 1
     if run.latest_step() != int(state.step):
         save(int(state.step))
-    _plot_stages(before, history, run.curves_path)
+    if plotted != len(history):  # not drawn already with the whole history
+        _plot_stages(before, history, run.curves_path)
     run.close()
     return {"state": state, "history": history, "data_path": data_path, "functions": fns, "stopped_by_hook": hooked}
