@@ -20,8 +20,11 @@ pytestmark = pytest.mark.usefixtures("fast_compile")  # see tests/conftest.py
 # No Transformer layer: these tests are about the training loop (schedule, data paths, resume),
 # the layers are test_reward_model.py's (and this module's sharded step keeps one).
 TINY = RewardModelConfig(d_model=16, num_heads=2, num_layers=0, mlp_dim=32, head_hidden=(16, 16))
-SMALL_RUN = RewardTrainConfig(model=TINY, data=DatasetConfig(val_fraction=0.5), batch_size=2, epochs=2,
-                        warmup_epochs=1, t0_epochs=1, checkpoint_every=2, eval_batch_size=4, plot_every=1)
+# One configuration for the module's runs (the host loop's and the resume test's), so their
+# functions compile once. curves.png is redrawn once per run, at its last epoch (a redraw costs
+# more CPU than the run's steps).
+SMALL_RUN = RewardTrainConfig(model=TINY, data=DatasetConfig(val_fraction=0.5), batch_size=2, epochs=4,
+                        warmup_epochs=1, t0_epochs=1, checkpoint_every=4, eval_batch_size=4, plot_every=4)
 
 
 def _episodes(root, train_data, n=2, t=5):
@@ -77,12 +80,12 @@ def test_host_loop_both_data_paths_equal_the_in_graph_run(tmp_path, train_data):
         for k in ("val/loss/pl", "train/loss/total", "best_val", "optim/lr"):
             np.testing.assert_allclose([h[k] for h in run["history"]], np.asarray(hist[k]), rtol=1e-5, err_msg=k)
     rows = [json.loads(line) for line in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
-    assert [r["epoch"] for r in rows] == [0, 1]
+    assert [r["epoch"] for r in rows] == [0, 1, 2, 3]
     for k in ("train/loss/pl", "train/loss/div", "train/loss/l2", "train/loss/focal", "val/rank/top1",
               "val/rank/kendall_tau", "train/optim/grad_norm", "optim/lr"):
         assert np.isfinite(rows[-1][k]), k
     assert (tmp_path / "a" / "curves.png").stat().st_size > 1000
-    assert int(a["state"].step) == 2 * a["functions"].steps_per_epoch
+    assert int(a["state"].step) == 4 * a["functions"].steps_per_epoch
 
 
 _KILL_SCRIPT = """
@@ -103,12 +106,10 @@ def _script(cfg, eps, out, slow):
 
 
 def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path, train_data):
-    import dataclasses
-
     eps = _episodes(tmp_path, train_data)
     env = dict(os.environ, JAX_PLATFORMS="cpu", **train_data.fast_compile_env)
     # Reference: never stopped (in this process).
-    cfg = dataclasses.replace(SMALL_RUN, epochs=4)
+    cfg = SMALL_RUN
     ds = load_preference_dataset(eps, TINY, cfg.data)
     ref = fit_reward(cfg, ds, tmp_path / "ref", progress=False)
     total = int(ref["state"].step)
@@ -139,7 +140,9 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path, train_data):
 
 _SHARD_SCRIPT = """
 import os
-os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+# Four host devices, with the suite's compiler setting (tests/conftest.py; the two programs
+# compared below are compiled with the same emitters).
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4 --xla_cpu_use_fusion_emitters=false"
 os.environ["JAX_PLATFORMS"] = "cpu"
 import jax, jax.numpy as jnp, numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
