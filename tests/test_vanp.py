@@ -26,9 +26,10 @@ TINY = VANPConfig(image_hw=(16, 16), history=3, history_stride=1, pred_len=4, cn
                   num_layers=1, num_heads=2, mlp_dim=32, n_registers=2, action_d_model=8, action_layers=1,
                   projector_dims=(32, 32), goal_hidden=(8,), controller_hidden=(16,), track_steps=2)
 
-# The same loops in both training tests, so their compiled steps are shared.
+# The same loops in both training tests, so their compiled steps are shared. A checkpoint (and
+# its curves.png) at each phase's end only, beside the interruption hook's.
 TRAIN = VANPTrainConfig(batch_size=16, learning_rate=2e-3, steps_per_call=10, pretrain_steps=20, policy_steps=40,
-                        eval_every=20, checkpoint_every=20)
+                        eval_every=20, checkpoint_every=40)
 
 
 # --- VICReg vs a NumPy reference -------------------------------------------------------------
@@ -205,18 +206,26 @@ def drives(tmp_path_factory):
     return [_write_drive(root, f"e{i}", t=14, seed=i) for i in range(5)]
 
 
-def test_pretrain_step_reduces_the_loss_on_a_tiny_set(drives):
+@pytest.fixture(scope="module")
+def vanp_data(drives):
+    """The samples of the training tests (a fifth of the drives held out for validation)."""
     from halo_jax.rl.transitions import TransitionConfig
 
-    data = load_vanp_data(drives, TINY, TransitionConfig(val_fraction=0.0))
+    return load_vanp_data(drives, TINY, TransitionConfig(val_fraction=0.2))
+
+
+def test_pretrain_step_reduces_the_loss_on_a_tiny_set(vanp_data):
     tc = TRAIN
     fns = make_vanp_functions(TINY, tc)
-    dd = VANPDeviceData.from_data(data, 64)
-    # Evaluate on the training samples themselves: the same fixed set before and after.
-    dd_eval = dd.replace(val={k: v[:32] for k, v in dd.train.items()})
+    dd = VANPDeviceData.from_data(vanp_data, tc.val_max)
+    # Evaluate on the training samples themselves: the same fixed set before and after. (The
+    # padded training set has the validation set's shapes, and the calls are jitted as fit_vanp
+    # jits them, so this test and the fitted run share their compiled programs.)
+    dd_eval = dd.replace(val=dd.train)
+    assert jax.tree.map(jnp.shape, dd_eval.val) == jax.tree.map(jnp.shape, dd.val)
     state = jax.jit(fns.pretrain_init)(jax.random.key(0))
     before = float(jax.jit(fns.pretrain_eval)(state.params, dd_eval)["val/pretext_loss"])
-    call = jax.jit(fns.pretrain_call)
+    call = jax.jit(fns.pretrain_call, donate_argnums=0)
     infos = []
     for _ in range(3):
         state, info = call(state, dd)
@@ -227,16 +236,29 @@ def test_pretrain_step_reduces_the_loss_on_a_tiny_set(drives):
 
 
 @pytest.fixture(scope="module")
-def fitted(drives, tmp_path_factory):
+def fitted(vanp_data, tmp_path_factory):
     """One whole tiny run (both phases and the bundle), shared by the tests that read it."""
-    from halo_jax.rl.transitions import TransitionConfig
-
-    data = load_vanp_data(drives, TINY, TransitionConfig(val_fraction=0.2))
     run = tmp_path_factory.mktemp("vanp_fit") / "run"
-    return data, run, fit_vanp(data, run, TINY, TRAIN, progress=False, meta={"preset": "test"})
+    return vanp_data, run, fit_vanp(vanp_data, run, TINY, TRAIN, progress=False, meta={"preset": "test"})
 
 
-def test_fit_vanp_trains_exports_a_bundle_that_round_trips_and_drives(fitted):
+@pytest.fixture(scope="module")
+def fitted_loop(fitted):
+    """The fitted bundle's closed loop in the test worlds (`run_trials` of its `make_vanp_policy`):
+    (bundle, initial carry, final state, trace, final carry), read by the closed-loop checks and
+    by the seeds-in-one-program check as seed 0's own loop."""
+    from halo_jax.sim.loop import run_trials
+
+    bundle_path = fitted[2]["bundle"]
+    b = load_vanp(bundle_path)
+    worlds, cfg = _loop_worlds_and_config()
+    policy = make_vanp_policy(bundle_path, control_dt_s=cfg.dt)
+    carry0 = vanp_initial_carry(b, 2, control_dt_s=cfg.dt)
+    final, trace, carry = run_trials(policy, worlds, carry0, jax.random.key(LOOP_SEED), cfg)
+    return b, carry0, final, trace, carry
+
+
+def test_fit_vanp_trains_exports_a_bundle_that_round_trips_and_drives(fitted, fitted_loop):
     from halo_jax.vanp.model import FrameEncoder, VANPPolicyNet
 
     data, run, out = fitted
@@ -287,7 +309,7 @@ def test_fit_vanp_trains_exports_a_bundle_that_round_trips_and_drives(fitted):
     with pytest.raises(InputError, match="config.json"):
         fit_vanp(data, run, TINY, dataclasses.replace(tc, learning_rate=1e-3), progress=False,
                  meta={"preset": "test"})
-    _drives_the_closed_loop(bundle_path, b)
+    _drives_the_closed_loop(fitted_loop)
 
 
 def test_an_interrupted_vanp_run_resumes_to_the_same_numbers(fitted, tmp_path):
@@ -319,14 +341,12 @@ def _loop_worlds_and_config():
                                                            record_images=True)
 
 
-def _drives_the_closed_loop(bundle_path, b):
-    from halo_jax.sim.loop import run_trials
+LOOP_SEED = 0  # the key of the closed-loop tests' trials
 
-    worlds, cfg = _loop_worlds_and_config()
-    policy = make_vanp_policy(bundle_path, control_dt_s=0.1)
-    carry0 = vanp_initial_carry(b, 2, control_dt_s=0.1)
+
+def _drives_the_closed_loop(fitted_loop):
+    b, carry0, final, trace, carry = fitted_loop
     assert carry0["frames"].shape == (2, (TINY.span - 1) * 2 + 1, 16, 16, 3)
-    final, trace, carry = run_trials(policy, worlds, carry0, jax.random.key(0), cfg)
     acts = np.asarray(trace.action)
     assert acts.shape == (2, 4, 2) and np.isfinite(acts).all()
     assert (acts[..., 0] >= 0).all() and (acts[..., 0] <= 2.0).all() and (np.abs(acts[..., 1]) <= 2.0).all()
@@ -350,23 +370,24 @@ def _drives_the_closed_loop(bundle_path, b):
     np.testing.assert_allclose(acts[:, 3], np.asarray(b.act(hist3, goal3)), rtol=1e-3, atol=1e-4)
 
 
-def test_every_seed_in_one_closed_loop_program_equals_each_seeds_own_loop(fitted, good_bundle):
+def test_every_seed_in_one_closed_loop_program_equals_each_seeds_own_loop(fitted_loop, good_bundle):
     """The benchmark's VANP evaluation (`run_vanp_seeds`: seeds x trials, one program) drives each
-    seed's bundle exactly as that bundle's own `run_trials` does in the same trials."""
-    import dataclasses as dc
-
+    seed's bundle exactly as that bundle's own `run_trials` does in the same trials (the fitted
+    bundle's own loop is `fitted_loop`'s, in the same worlds with the same config and key)."""
     from halo_jax.benchmark.vanp_stage import run_vanp_seeds
     from halo_jax.sim.loop import run_trials
 
     worlds, cfg = _loop_worlds_and_config()
-    cfg = dc.replace(cfg, record_images=False)
-    bundles = [load_vanp(fitted[2]["bundle"]), load_vanp(good_bundle)]
-    key = jax.random.key(3)
+    bundles = [fitted_loop[0], load_vanp(good_bundle)]
+    key = jax.random.key(LOOP_SEED)
     final, trace = run_vanp_seeds(bundles, worlds, key, cfg)
     assert trace.action.shape == (2, 2, 4, 2)
     for s, b in enumerate(bundles):
-        f1, t1, _ = run_trials(make_vanp_policy(b, control_dt_s=cfg.dt), worlds,
-                               vanp_initial_carry(b, 2, control_dt_s=cfg.dt), key, cfg)
+        if s == 0:
+            f1, t1 = fitted_loop[2], fitted_loop[3]
+        else:
+            f1, t1, _ = run_trials(make_vanp_policy(b, control_dt_s=cfg.dt), worlds,
+                                   vanp_initial_carry(b, 2, control_dt_s=cfg.dt), key, cfg)
         np.testing.assert_allclose(np.asarray(trace.action[s]), np.asarray(t1.action), rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(np.asarray(final.robot.pose[s]), np.asarray(f1.robot.pose), rtol=1e-5, atol=1e-5)
     assert not np.allclose(np.asarray(trace.action[0]), np.asarray(trace.action[1]))
