@@ -16,8 +16,10 @@ from halo_jax.reward.train import (RewardTrainConfig, default_reward_hparams, fi
 
 pytestmark = pytest.mark.usefixtures("fast_compile")  # see tests/conftest.py
 TINY = RewardModelConfig(d_model=8, num_heads=2, num_layers=1, mlp_dim=16)  # the CLI model of CLI_TINY
+# curves.png is drawn once per run, at its last epoch (plot_every = epochs; restart_config keeps
+# it): a redraw costs more CPU than a tiny run's steps.
 RUN1 = RewardTrainConfig(model=TINY, data=DatasetConfig(val_fraction=0.5), batch_size=2, epochs=2,
-                         warmup_epochs=1, t0_epochs=1, checkpoint_every=100, eval_batch_size=4, plot_every=1,
+                         warmup_epochs=1, t0_epochs=1, checkpoint_every=100, eval_batch_size=4, plot_every=2,
                          learning_rate=3e-3)
 CLI_TINY = ["--d-model", "8", "--heads", "2", "--layers", "1", "--mlp-dim", "16"]
 
