@@ -164,7 +164,8 @@ class RunDir:
         restored = self.restore({"state": state})
         if restored is not None:
             items, meta = restored
-            state, history, step = items["state"], list(meta["history"]), int(meta["step"])
+            history, step = list(meta["history"]), int(meta["step"])
+            state = jax.tree.map(_placed_like, items["state"], state)
         self.start()
         return state, history, step
 
@@ -200,6 +201,19 @@ class RunDir:
         if self._mgr is not None:
             self._mgr.close()
             self._mgr = None
+
+
+def _placed_like(restored, template):
+    """A restored leaf committed to its device only if the fresh state's leaf is: orbax commits
+    every array it restores, while a fresh state (a jit output of uncommitted inputs) is not, and
+    jit compiles a second set of programs for committed arguments. Uncommitted like the fresh
+    state, a resumed run calls the programs a fresh run in the process compiled."""
+    if isinstance(template, jax.Array) and isinstance(restored, jax.Array) and not template.committed \
+            and restored.committed:
+        import numpy as np
+
+        return jax.device_put(np.asarray(restored))
+    return restored
 
 
 def load_checkpoint(path, step: int | None = None) -> tuple[dict, dict]:
