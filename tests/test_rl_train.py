@@ -20,8 +20,10 @@ from halo_jax.rl.transitions import TransitionConfig, build_offline_data
 TINY = RewardModelConfig(num_patches=16, feature_dim=8, d_model=8, num_layers=1, num_heads=1, mlp_dim=8,
                          head_hidden=(8,), mask_hw=(8, 8))
 NETS = Networks(NetworkConfig(trunk=TINY, hidden=(16,)))
+# Checkpoints (each redraws curves.png) at 4 and at the end; the kill lands on the one at 4, the
+# interruption hook makes its own.
 CFG = PolicyTrainConfig(algo="iql", steps=6, batch_size=8, updates_per_call=2, seeds=(0, 1), eval_every=2,
-                        checkpoint_every=2)
+                        checkpoint_every=4)
 pytestmark = pytest.mark.usefixtures("fast_compile")  # see tests/conftest.py
 
 
