@@ -149,7 +149,8 @@ def test_chunked_critic_update_equals_the_whole_batch(algo, grid):
     cfg = IQLConfig() if algo == "iql" else TD3BCConfig()
     init = init_iql if algo == "iql" else init_td3bc
     update = jax.jit(iql_update if algo == "iql" else td3bc_update)
-    agent = jax.jit(lambda k: init(k, cfg, NETS, grid))(jax.random.key(0))
+    # Without a grid, the module's shared init (the same function of the same config).
+    agent = (_init(algo) if grid == 0 else jax.jit(lambda k: init(k, cfg, NETS, grid)))(jax.random.key(0))
     b = _batch(jax.random.key(5), n=8, grid=grid)
     outs = []
     for micro in (0, 2):
@@ -206,10 +207,17 @@ def _fast_update(algo):
     return jax.jit(fn), jax.jit(jax.vmap(fn))
 
 
+def _fast_agent(agent, algo):
+    """`agent` with the config and hyperparameters `_fast_update`'s function gives it. Passed in
+    with them already, its agents have one structure (the config is static) in every call, so the
+    function traces and compiles once, not once more for the agents it returns."""
+    return agent.replace(config=FAST[algo], hparams=FAST[algo].hparams())
+
+
 @pytest.mark.parametrize("algo", ["iql", "td3bc"])
 def test_known_answer_both_algorithms_choose_the_good_action(algo):
     _, bank = _known_answer_data()
-    agent = _init(algo)(jax.random.key(0))
+    agent = _fast_agent(_init(algo)(jax.random.key(0)), algo)
     fn, _ = _fast_update(algo)
     for i in range(6):
         agent, _ = fn(agent, jax.random.key(10 + i))
@@ -226,7 +234,7 @@ def test_vmapped_seeds_equal_separate_runs(algo):
     single, vmapped = _fast_update(algo)
     init = _init(algo)
     keys = [jax.random.key(s) for s in (3, 4)]
-    agents = [init(k) for k in keys]
+    agents = [_fast_agent(init(k), algo) for k in keys]
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *agents)
     va, vinfo = vmapped(stacked, jnp.stack([jax.random.key(30), jax.random.key(40)]))
     b = _batch(jax.random.key(5))
