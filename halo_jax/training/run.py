@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import jax
+import numpy as np
 
 from halo_jax.errors import InputError
 from halo_jax.io import atomic_write_text, write_jsonl
@@ -210,8 +211,6 @@ def _placed_like(restored, template):
     state, a resumed run calls the programs a fresh run in the process compiled."""
     if isinstance(template, jax.Array) and isinstance(restored, jax.Array) and not template.committed \
             and restored.committed:
-        import numpy as np
-
         return jax.device_put(np.asarray(restored))
     return restored
 
