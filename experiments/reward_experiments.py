@@ -33,9 +33,8 @@ def _dataset(run: Path, preset: str, overrides: dict, privileged: bool = False):
 
     if preset not in PRESETS:
         raise InputError(f"--preset: {preset!r} is not one of {sorted(PRESETS)}")
-    p = PRESETS[preset]()
     source = PRIVILEGED_SOURCE if privileged else LEARNED_SOURCE
-    cfg = (p.privileged_view() if privileged else p).reward
+    cfg = source.view(PRESETS[preset]()).reward
     overrides = dict(overrides)
     model = overrides.pop("model", {})
     loss = overrides.pop("loss", {})

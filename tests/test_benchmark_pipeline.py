@@ -540,3 +540,37 @@ def test_cli_out_is_a_file_or_foreign_directory(tmp_path):
     r = _cli("--preset", "tiny", "--out", str(d), "--no-progress")
     assert r.returncode == 2 and "not empty" in r.stderr
     assert sorted(p.name for p in d.iterdir()) == ["mine.txt"]
+
+
+def test_reward_experiments_ceilings_read_the_source_asked_for(tiny_run, capsys):
+    """experiments/reward_experiments.py on the tiny run: `--privileged` reads the privileged
+    rung's features (the kNN probe of the features changes) on the same split and answers (the
+    ceilings that read only the targets and masks do not); an unknown preset is one line, exit 2."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "reward_experiments.py"
+    spec = importlib.util.spec_from_file_location("reward_experiments", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out, _, _ = tiny_run
+    results = []
+    for extra in ([], ["--privileged"]):
+        assert mod.main(["ceilings", "--run", str(out), "--preset", "tiny", "--k", "3", *extra]) == 0
+        results.append(json.loads(capsys.readouterr().out.strip().splitlines()[-1]))
+    learned, privileged = results
+    for name in ("target_ceiling", "mask_ceiling", "prior"):
+        assert learned[name] == privileged[name], name
+    # Each source's kNN probe is the one computed here from that source's own feature files.
+    from halo_jax.benchmark.pipeline import LEARNED_SOURCE, PRIVILEGED_SOURCE
+    from halo_jax.reward.dataset import load_preference_dataset
+    from halo_jax.reward.diagnostics import ceilings
+
+    dirs = sorted(d for d in (out / "episodes").iterdir() if d.is_dir() and not d.name.startswith("."))
+    for got, source in ((learned, LEARNED_SOURCE), (privileged, PRIVILEGED_SOURCE)):
+        cfg = source.view(get_preset("tiny")).reward
+        ds = load_preference_dataset(dirs, cfg.model, cfg.data, features=source.features)
+        assert got["knn3"] == pytest.approx(ceilings(ds, cfg, k=3)["knn3"]), source.features
+    assert mod.main(["ceilings", "--run", str(out), "--preset", "nope"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--preset: 'nope'" in err[0]
