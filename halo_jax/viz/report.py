@@ -81,7 +81,8 @@ def save_trajectory_plots(out: Path, worlds, arr: dict, scenarios, trials: int, 
         e = arr["expert/path"][i]
         ax.plot(e[:, 0], e[:, 1], "--", color="k", lw=2.0, label="expert")
         _crop_to(ax, [*paths.values(), e, np.asarray(world.start)[None], np.asarray(world.goal)[None]])
-        ax.legend(loc="upper left", fontsize=7, framealpha=0.8)
+        # Below the map, never over it: a long, cropped map leaves no free corner for a dozen rows.
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=3, fontsize=7, frameon=False)
         ax.set_title(f"{scen}: trial 1 of {trials}")
         path = out / f"trajectories_{scen}.png"
         _save_fig(fig, path)
