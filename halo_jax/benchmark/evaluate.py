@@ -61,6 +61,13 @@ def _robots(robot) -> tuple[RobotConfig, ...]:
     return (robot,) if isinstance(robot, RobotConfig) else tuple(robot)
 
 
+@functools.partial(jax.jit, static_argnums=2)
+def _start_blocked(pose, world, robot):
+    from halo_jax.sim.dynamics import in_collision
+
+    return in_collision(pose, world, robot, margin_m=0.1)
+
+
 def trial_worlds(scenario: str, config, *, robot: RobotConfig | tuple = RobotConfig.jackal()):
     """The `config.trials` trial worlds of one scenario, stacked (leading axis = trials).
 
@@ -70,7 +77,6 @@ def trial_worlds(scenario: str, config, *, robot: RobotConfig | tuple = RobotCon
     the start are moved 3 m on along their way. `robot` may be several robots: a start is then
     kept only if it is free for every one of them, so all of them drive the same trial worlds.
     """
-    from halo_jax.sim.dynamics import in_collision
     from halo_jax.sim.families import make_world
     from halo_jax.sim.world import EVAL_SCENARIOS, FAMILIES, stack_worlds
 
@@ -85,8 +91,7 @@ def trial_worlds(scenario: str, config, *, robot: RobotConfig | tuple = RobotCon
             d = rng.uniform(-1.0, 1.0, size=3) * np.array([config.start_jitter_m, config.start_jitter_m,
                                                             config.start_jitter_rad]) * scale
             cand = start0 + d
-            if not any(bool(in_collision(jnp.asarray(cand, jnp.float32), base, r, margin_m=0.1))
-                       for r in _robots(robot)):
+            if not any(bool(_start_blocked(jnp.asarray(cand, jnp.float32), base, r)) for r in _robots(robot)):
                 start = cand
                 break
         pos = np.asarray(base.ped_pos, np.float64).copy()
@@ -110,10 +115,8 @@ def trial_worlds(scenario: str, config, *, robot: RobotConfig | tuple = RobotCon
 def evaluation_worlds(config, robot: RobotConfig | tuple = RobotConfig.jackal()):
     """All scenarios' trial worlds stacked in scenario-major order: (S * trials, ...); `robot`
     one robot or all the evaluation's robots (`trial_worlds`)."""
-    from halo_jax.sim.world import stack_worlds, unstack_world
-
     per = [trial_worlds(s, config, robot=robot) for s in config.scenarios]
-    return stack_worlds([unstack_world(w, i) for w in per for i in range(config.trials)])
+    return jax.tree.map(lambda *xs: jnp.asarray(np.concatenate([np.asarray(x) for x in xs])), *per)
 
 
 def robot_cameras(robot: RobotConfig, train_camera, resize_short: int | None = None):
@@ -268,16 +271,12 @@ def oracle_dwa_policy(*, robot: RobotConfig, dwa_config, grid=None) -> Callable:
 
 @functools.lru_cache(maxsize=16)
 def _seed_runner(factory, config):
-    """seeds x trials in one program: inner vmap over trials (worlds, carries, keys; params
-    shared), outer over seeds (trials shared, so every seed drives the very same trials with the
-    same noise)."""
-    from halo_jax.sim.loop import make_episode
+    """seeds x trials in one program (`halo_jax.sim.loop.batched_episodes`, seeded): every seed
+    drives the very same trials with the same noise."""
+    from halo_jax.sim.loop import batched_episodes
 
-    def one(world, carry, params, key):
-        final, trace, _ = make_episode(factory(params), config)(world, carry, key)
-        return final, trace
-
-    return jax.jit(jax.vmap(jax.vmap(one, in_axes=(0, 0, None, 0)), in_axes=(None, None, 0, None)))
+    run = jax.jit(batched_episodes(factory, config, seeded=True))
+    return lambda worlds, carries, params, keys: run(worlds, carries, params, keys)[:2]
 
 
 def run_seeds(factory: Callable, params, worlds, key, config, carries=None):
@@ -296,6 +295,9 @@ def run_seeds(factory: Callable, params, worlds, key, config, carries=None):
 
 def seed_records(final, trace, config) -> list[dict]:
     """Per-seed host records (`trial_record`) of `run_seeds`' output."""
+    # To the host once, then sliced in NumPy: slicing device arrays dispatches one small program
+    # per array per seed.
+    final, trace = jax.device_get((final, trace))
     s = int(final.step.shape[0])
     return [trial_record(jax.tree.map(lambda x: x[i], final), jax.tree.map(lambda x: x[i], trace), config)
             for i in range(s)]
@@ -315,7 +317,7 @@ def run_method(policy: Callable, worlds, carries, key, config):
 
 def trial_record(final, trace, config) -> dict:
     """Host arrays of a batch of finished trials (see `run_method`)."""
-    path = jnp.concatenate([trace.pose[:, :, :2], final.robot.pose[:, None, :2]], axis=1)
+    path = np.concatenate([np.asarray(trace.pose)[:, :, :2], np.asarray(final.robot.pose)[:, None, :2]], axis=1)
     steps = np.asarray(final.step)
     return {"path": np.asarray(path, np.float32), "reached": np.asarray(final.reached),
             "collided": np.asarray(final.collided), "steps": steps,

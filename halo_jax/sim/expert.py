@@ -372,14 +372,17 @@ def run_expert(worlds, key, robot: RobotConfig, sim_config=None, config: ExpertC
 @functools.lru_cache(maxsize=16)
 def _expert_runner(robot, sim_config, config):
     """One compiled runner per (robot, sim config, expert config): repeated calls do not retrace."""
-    from halo_jax.sim.loop import make_episode
+    from halo_jax.sim.loop import batched_episodes
 
-    def one(world, k):
-        carry = expert_init(world, robot, config)
-        final, trace, _ = make_episode(make_expert_policy(robot, config, sim_config.dt), sim_config)(world, carry, k)
+    policy = make_expert_policy(robot, config, sim_config.dt)
+    run = batched_episodes(lambda _: policy, sim_config)
+
+    def all_trials(worlds, keys):
+        carries = jax.vmap(lambda w: expert_init(w, robot, config))(worlds)
+        final, trace, _ = run(worlds, carries, None, keys)
         return final, trace
 
-    return jax.jit(jax.vmap(one))
+    return jax.jit(all_trials)
 
 
 def run_danger(worlds, key, robot: RobotConfig, sim_config=None, keep_s: float = 1.0, speed: float = 1.0):

@@ -1,4 +1,4 @@
-"""The closed loop: one episode is one `lax.scan`; trials are a `vmap` over worlds and keys.
+"""The closed loop: one episode is one `lax.scan`; trials are one scan of a step vmapped over them.
 
 A policy is any callable `policy(obs, carry) -> (action, carry)` with `obs` an `Observation`
 and `carry` a pytree of its own (a learned policy's parameters need not be in it: close over
@@ -28,7 +28,7 @@ from halo_jax.sim.privileged import geometry_image
 from halo_jax.sim.render import RenderConfig, default_camera, render
 
 __all__ = ["SimConfig", "Observation", "SimState", "Trace", "goal_in_robot_frame", "observe", "make_episode",
-           "run_trials"]
+           "batched_episodes", "run_trials"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,12 +142,8 @@ def observe(state: SimState, config: SimConfig, key) -> Observation:
                        goal=goal_in_robot_frame(pose, state.world.goal), privileged=state.world)
 
 
-def make_episode(policy: Callable, config: SimConfig = SimConfig()):
-    """Build `episode(world, policy_carry, key) -> (final SimState, Trace, final policy carry)`.
-
-    The returned function is pure and jittable; vmap it over worlds, carries and keys for trials
-    (`run_trials`).
-    """
+def _step_fn(policy: Callable, config: SimConfig):
+    """One control step of one trial: `step((SimState, policy carry), key) -> (carry, Trace row)`."""
 
     def step(carry, key):
         state, pcarry = carry
@@ -175,18 +171,64 @@ def make_episode(policy: Callable, config: SimConfig = SimConfig()):
                     image=obs.image if config.record_images else None, active=~state.done)
         return (new_state, new_pcarry), rec
 
+    return step
+
+
+def _initial_state(world) -> SimState:
+    return SimState(world=world, robot=initial_robot_state(world), step=jnp.int32(0), done=jnp.bool_(False),
+                    reached=jnp.bool_(False), collided=jnp.bool_(False))
+
+
+def make_episode(policy: Callable, config: SimConfig = SimConfig()):
+    """Build `episode(world, policy_carry, key) -> (final SimState, Trace, final policy carry)`.
+
+    The returned function is pure and jittable; `batched_episodes` runs many at once, exactly as
+    `vmap(episode)` would (`run_trials`).
+    """
+    step = _step_fn(policy, config)
+
     def episode(world, policy_carry, key):
-        state = SimState(world=world, robot=initial_robot_state(world), step=jnp.int32(0), done=jnp.bool_(False),
-                         reached=jnp.bool_(False), collided=jnp.bool_(False))
         keys = jax.random.split(key, config.max_steps)
-        (final, pcarry), trace = jax.lax.scan(step, (state, policy_carry), keys)
+        (final, pcarry), trace = jax.lax.scan(step, (_initial_state(world), policy_carry), keys)
         return final, trace, pcarry
 
     return episode
 
 
+def batched_episodes(policy_of: Callable, config: SimConfig = SimConfig(), *, seeded: bool = False):
+    """`run(worlds, carries, params, keys) -> (final SimState, Trace, carries)`: many episodes as
+    one `lax.scan` over time of a step vmapped over the trials, `vmap(make_episode(...))` in one
+    pass (tracing the step once under vmap costs far less than batching a traced scan).
+
+    Trial n drives `worlds[n]` from `carries[n]` with the per-step keys `make_episode` draws
+    from `keys[n]`. Unseeded, the policy is `policy_of(params)` for every trial and the outputs
+    lead with N; `seeded=True`, `params` leads with S and seed s's policy is
+    `policy_of(params[s])`: every seed drives every trial (same worlds, same noise), outputs
+    lead with (S, N).
+    """
+
+    def run(worlds, carries, params, keys):
+        state0 = jax.vmap(lambda w, c: (_initial_state(w), c))(worlds, carries)
+        step_keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, config.max_steps))(keys), 0, 1)  # (T, N)
+
+        def one(carry, key, p):
+            return _step_fn(policy_of(p), config)(carry, key)
+
+        if seeded:
+            s = jax.tree.leaves(params)[0].shape[0]
+            state0 = jax.tree.map(lambda x: jnp.broadcast_to(x, (s,) + x.shape), state0)
+            body = jax.vmap(jax.vmap(one, in_axes=(0, 0, None)), in_axes=(0, None, 0))
+        else:
+            body = jax.vmap(one, in_axes=(0, 0, None))
+        (final, pcarry), trace = jax.lax.scan(lambda c, k: body(c, k, params), state0, step_keys)
+        time_axis = 2 if seeded else 1
+        return final, jax.tree.map(lambda x: jnp.moveaxis(x, 0, time_axis), trace), pcarry
+
+    return run
+
+
 def run_trials(policy: Callable, worlds, policy_carries, key, config: SimConfig = SimConfig()):
-    """Run one episode per stacked world (vmapped, jitted once per policy and config).
+    """Run one episode per stacked world (`batched_episodes`, jitted once per policy and config).
 
     Args:
       policy: `(obs, carry) -> (action, carry)`.
@@ -203,4 +245,5 @@ def run_trials(policy: Callable, worlds, policy_carries, key, config: SimConfig 
 @functools.lru_cache(maxsize=32)
 def _trial_runner(policy, config):
     """One compiled runner per (policy, config), so repeated calls do not retrace."""
-    return jax.jit(jax.vmap(make_episode(policy, config)))
+    run = jax.jit(batched_episodes(lambda _: policy, config))
+    return lambda worlds, carries, keys: run(worlds, carries, None, keys)

@@ -106,7 +106,8 @@ class World:
 
 def stack_worlds(worlds) -> World:
     """Stack worlds of equal shapes along a new leading axis."""
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *worlds)
+    # Stacked on the host: `jnp.stack` would dispatch one program per field and world count.
+    return jax.tree.map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in xs])), *worlds)
 
 
 def unstack_world(worlds: World, i: int) -> World:
