@@ -206,7 +206,7 @@ def test_reward_stage_runs_both_stages_when_the_preset_says_so(tmp_path, train_d
     assert get_preset("paper").reward_restart is not None and get_preset("demo").reward_restart is None
     model = RewardModelConfig(d_model=8, num_heads=2, num_layers=1, mlp_dim=16)
     cfg = RewardTrainConfig(model=model, data=DatasetConfig(val_fraction=0.5), batch_size=2, epochs=2,
-                            warmup_epochs=1, t0_epochs=1, checkpoint_every=100, eval_batch_size=4, plot_every=1,
+                            warmup_epochs=1, t0_epochs=1, checkpoint_every=100, eval_batch_size=4, plot_every=2,
                             learning_rate=3e-3)
     p = dataclasses.replace(get_preset("tiny"), reward=cfg, seeds=1, image_px=224, resize_px=256,
                             reward_restart=RewardRestart(lr_scale=0.1, epochs=2, patience_epochs=2))

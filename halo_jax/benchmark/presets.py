@@ -321,7 +321,7 @@ def _tiny() -> BenchmarkPreset:
         extract=ExtractConfig(rate_hz=5.0, gap_s=0.5),
         reward=RewardTrainConfig(model=model, data=DatasetConfig(val_fraction=0.2, seed=0), batch_size=64, epochs=2,
                                  warmup_epochs=1, t0_epochs=2, patience_epochs=2, eval_batch_size=64,
-                                 checkpoint_every=10_000, plot_every=1, learning_rate=1e-3),
+                                 checkpoint_every=10_000, plot_every=2, learning_rate=1e-3),
         transitions=TransitionConfig(robot="jackal", hold_frames=(5, 20), seed=0),
         networks=NetworkConfig(trunk=trunk, hidden=(32, 32), action_scale=_jackal_scale()),
         iql=PolicyTrainConfig(algo="iql", steps=20, batch_size=32, updates_per_call=10, eval_every=20,
@@ -361,7 +361,7 @@ def _demo() -> BenchmarkPreset:
         # (validation top-1 0.10 against 0.51 over three seeds, docs/reward.md).
         reward=RewardTrainConfig(model=model, data=DatasetConfig(val_fraction=0.2, seed=0), batch_size=16,
                                  epochs=12, warmup_epochs=2, t0_epochs=10, patience_epochs=12, eval_batch_size=256,
-                                 checkpoint_every=100_000, plot_every=4, learning_rate=1e-3),
+                                 checkpoint_every=100_000, plot_every=12, learning_rate=1e-3),
         transitions=TransitionConfig(robot="jackal", seed=0),
         networks=NetworkConfig(trunk=trunk, hidden=(256, 256), action_scale=_jackal_scale(), critic="pooled"),
         iql=PolicyTrainConfig(algo="iql", **loop),
