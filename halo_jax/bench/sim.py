@@ -17,7 +17,7 @@ def bench_sim_step() -> dict:
 
     from halo_jax.sim import families as F
     from halo_jax.sim import world as W
-    from halo_jax.sim.loop import SimConfig, make_episode
+    from halo_jax.sim.loop import SimConfig, batched_episodes
 
     n_trials, n_steps = 10, 10
     cfg = SimConfig(max_steps=n_steps)
@@ -28,10 +28,11 @@ def bench_sim_step() -> dict:
         bump = jnp.mean(obs.image.astype(jnp.float32)) * 0.0
         return jnp.stack([0.8 + bump, 0.1 * jnp.sin(carry)]), carry + 1.0
 
-    episode = jax.jit(jax.vmap(make_episode(policy, cfg)))
+    # The closed loop `run_trials` and the benchmark's evaluation run: one scan of a vmapped step.
+    episodes = jax.jit(batched_episodes(lambda _: policy, cfg))
     keys = jax.random.split(jax.random.key(0), n_trials)
     carry = jnp.zeros(n_trials)
-    fn = lambda: episode(worlds, carry, keys)[0].robot.pose  # noqa: E731
+    fn = lambda: episodes(worlds, carry, None, keys)[0].robot.pose  # noqa: E731
     times = time_calls(fn, warmup=1, repeats=3)
     t = median(times)
     return {
