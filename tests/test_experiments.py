@@ -1,4 +1,4 @@
-"""experiments/grid_augmentation.py's input checks (its full run is documented in docs/rl.md)."""
+"""The input checks of the scripts under experiments/ (their full runs are documented in docs/)."""
 
 import subprocess
 import sys
@@ -16,3 +16,22 @@ def test_grid_augmentation_without_a_finished_run_is_one_line_exit_2(tmp_path):
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and "reward.msgpack" in lines[0] and "halo-jax benchmark" in lines[0]
     assert not (tmp_path / "out").exists()
+
+
+def _variant(*args):
+    return subprocess.run([sys.executable, str(ROOT / "experiments" / "preset_variant.py"), *map(str, args)],
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_preset_variant_bad_input_is_one_line_exit_2(tmp_path):
+    afile = tmp_path / "afile"
+    afile.write_text("keep me")
+    for args, needle in ((["--expert-drives", "0", "--out", tmp_path / "o"], "--expert-drives"),
+                         (["--danger-drives", "two", "--out", tmp_path / "o"], "--danger-drives"),
+                         (["--preset", "nope", "--out", tmp_path / "o"], "nope"),
+                         (["--out", afile], str(afile))):
+        p = _variant(*args)
+        lines = p.stderr.strip().splitlines()
+        assert p.returncode == 2 and len(lines) == 1 and needle in lines[0], (args, p.stderr)
+        assert "Traceback" not in p.stderr
+    assert not (tmp_path / "o").exists() and afile.read_text() == "keep me"

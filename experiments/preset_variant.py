@@ -1,0 +1,85 @@
+"""A benchmark preset with some of its sizes changed, run end to end like `halo-jax benchmark`.
+
+    python experiments/preset_variant.py --preset demo --expert-drives 24 --danger-drives 12 \
+        --out results/demo_drives24
+
+Changes only what is asked (every other value is the preset's), records the changes in the run's
+`variant.json` and runs the whole pipeline into `--out` (resumable as `halo-jax benchmark` is: the
+same command again skips the finished stages). For experiments that isolate one difference
+between two presets (docs/benchmark.md). Bad input (an unknown preset, a count below 1, an `--out`
+that is a file) is one stderr line and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+
+def _count(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a count >= 1, got {n}")
+    return n
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (no usage block)
+        print(f"{self.prog}: {message}", file=sys.stderr)
+        sys.exit(2)
+
+
+def main(argv=None) -> int:
+    ap = _Parser(prog="preset_variant.py", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--preset", default="demo")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--expert-drives", type=_count, default=None, help="DriveConfig.expert_drives")
+    ap.add_argument("--danger-drives", type=_count, default=None, help="DriveConfig.danger_drives")
+    ap.add_argument("--policy-steps", type=_count, default=None, help="the IQL and TD3-BC runs' updates")
+    ap.add_argument("--reward-epochs", type=_count, default=None, help="RewardTrainConfig.epochs")
+    ap.add_argument("--no-progress", action="store_true")
+    a = ap.parse_args(argv)
+
+    from halo_jax.benchmark.pipeline import run_benchmark
+    from halo_jax.benchmark.presets import get_preset
+    from halo_jax.errors import InputError
+    from halo_jax.io import atomic_write_text
+
+    out = Path(a.out)
+    if out.exists() and not out.is_dir():
+        print(f"{out}: exists and is not a directory", file=sys.stderr)
+        return 2
+    try:
+        p = get_preset(a.preset)
+    except InputError as err:
+        print(err, file=sys.stderr)
+        return 2
+    changes = {}
+    drives = {k: v for k, v in (("expert_drives", a.expert_drives), ("danger_drives", a.danger_drives)) if v}
+    if drives:
+        p = dataclasses.replace(p, drives=dataclasses.replace(p.drives, **drives))
+        changes.update({f"drives.{k}": v for k, v in drives.items()})
+    if a.policy_steps:
+        p = dataclasses.replace(p, iql=dataclasses.replace(p.iql, steps=a.policy_steps),
+                                td3bc=dataclasses.replace(p.td3bc, steps=a.policy_steps))
+        changes.update({"iql.steps": a.policy_steps, "td3bc.steps": a.policy_steps})
+    if a.reward_epochs:
+        p = dataclasses.replace(p, reward=dataclasses.replace(p.reward, epochs=a.reward_epochs))
+        changes["reward.epochs"] = a.reward_epochs
+    try:
+        run_benchmark(p, out, progress=not a.no_progress, log=print)
+    except InputError as err:
+        print(err, file=sys.stderr)
+        return 2
+    atomic_write_text(out / "variant.json", json.dumps({"preset": a.preset, "changes": changes}, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
