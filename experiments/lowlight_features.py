@@ -1,7 +1,7 @@
 """How far the evaluation scenarios' camera frames lie from the training frames in the encoder's
-feature space, with the `patchproj` encoder as it is and with a per-image standardisation of its
-input (`PatchProjConfig.input_norm = 'per_image'`: the image's own channel means and pixel std
-instead of ImageNet's fixed ones).
+feature space, with the preset's `patchproj` encoder as it is, with a per-image standardisation of
+its input (`PatchProjConfig.input_norm = 'per_image'`: the image's own channel means and pixel
+std instead of ImageNet's fixed ones) and with a per-patch one (`'per_patch'`, `patchproj_lcn`).
 
     python experiments/lowlight_features.py --run results/demo --preset demo [--every 5] [--trials 10]
 
@@ -50,7 +50,8 @@ def main(argv=None) -> int:
     from halo_jax.nn.encoders import PatchProjConfig, PatchProjEncoder
 
     encoders = {"patchproj": make_encoder(p), "patchproj, input_norm per_image": PatchProjEncoder(
-        PatchProjConfig(image_size=p.image_px, input_norm="per_image"))}
+        PatchProjConfig(image_size=p.image_px, input_norm="per_image")), "patchproj_lcn, input_norm per_patch":
+        PatchProjEncoder(PatchProjConfig(image_size=p.image_px, input_norm="per_patch"))}
     tr = EvalTransform(resize_short=p.resize_px, crop=p.image_px)
     imgs = []
     for e in json.loads(idx.read_text())["episodes"]:

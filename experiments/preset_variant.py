@@ -3,6 +3,7 @@
     python experiments/preset_variant.py --preset demo --expert-drives 24 --danger-drives 12 \
         --out results/demo_drives24
 
+`--encoder patchproj_lcn` swaps the built-in encoder (features, reward model and policies).
 Changes only what is asked (every other value is the preset's), records the changes in the run's
 `variant.json` and runs the whole pipeline into `--out` (resumable as `halo-jax benchmark` is: the
 same command again skips the finished stages). For experiments that isolate one difference
@@ -43,6 +44,8 @@ def main(argv=None) -> int:
     ap.add_argument("--danger-drives", type=_count, default=None, help="DriveConfig.danger_drives")
     ap.add_argument("--policy-steps", type=_count, default=None, help="the IQL and TD3-BC runs' updates")
     ap.add_argument("--reward-epochs", type=_count, default=None, help="RewardTrainConfig.epochs")
+    ap.add_argument("--encoder", default=None, help="a built-in patchproj encoder (halo_jax.nn.encoders), for "
+                    "the features, the reward model's and the policies' configs alike")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
 
@@ -69,6 +72,17 @@ def main(argv=None) -> int:
         p = dataclasses.replace(p, iql=dataclasses.replace(p.iql, steps=a.policy_steps),
                                 td3bc=dataclasses.replace(p.td3bc, steps=a.policy_steps))
         changes.update({"iql.steps": a.policy_steps, "td3bc.steps": a.policy_steps})
+    if a.encoder:
+        from halo_jax.nn.encoders import PATCHPROJ_ENCODERS
+
+        if a.encoder not in PATCHPROJ_ENCODERS or not p.encoder.startswith("patchproj"):
+            print(f"--encoder: one of {', '.join(PATCHPROJ_ENCODERS)} on a patchproj preset, got {a.encoder!r}",
+                  file=sys.stderr)
+            return 2
+        p = dataclasses.replace(
+            p, encoder=a.encoder, reward=dataclasses.replace(p.reward, model=dataclasses.replace(p.reward.model, encoder=a.encoder)),
+            networks=dataclasses.replace(p.networks, trunk=dataclasses.replace(p.networks.trunk, encoder=a.encoder)))
+        changes["encoder"] = a.encoder
     if a.reward_epochs:
         p = dataclasses.replace(p, reward=dataclasses.replace(p.reward, epochs=a.reward_epochs))
         changes["reward.epochs"] = a.reward_epochs

@@ -1,4 +1,5 @@
-"""patchproj's per-image input standardisation: a NumPy reference, invariance to exposure, its hash."""
+"""patchproj's per-image and per-patch input standardisation: NumPy references, invariance to
+exposure (per image) and to a patch's own brightness and contrast (per patch), their hashes."""
 
 import numpy as np
 import pytest
@@ -9,9 +10,12 @@ from halo_jax.nn.encoders import PatchProjConfig, PatchProjEncoder, _patchproj_a
 def _reference(images, cfg):
     proj, pos = _patchproj_arrays(cfg)
     x = images.astype(np.float64) / 255.0
-    x = (x - x.mean((1, 2), keepdims=True)) / (x.std((1, 2, 3), keepdims=True) + 1e-3)
+    if cfg.input_norm == "per_image":
+        x = (x - x.mean((1, 2), keepdims=True)) / (x.std((1, 2, 3), keepdims=True) + 1e-3)
     b, s, p = x.shape[0], cfg.image_size, cfg.patch_size
     x = x.reshape(b, s // p, p, s // p, p, 3).transpose(0, 1, 3, 2, 4, 5).reshape(b, -1, p * p * 3)
+    if cfg.input_norm == "per_patch":
+        x = (x - x.mean(-1, keepdims=True)) / (x.std(-1, keepdims=True) + 1e-2)
     t = x @ proj + pos
     t = t - t.mean(-1, keepdims=True)
     return t / np.sqrt((t ** 2).mean(-1, keepdims=True) + 1e-6)
@@ -33,10 +37,33 @@ def test_per_image_matches_numpy_and_ignores_exposure():
     assert np.all(np.isfinite(np.asarray(enc(np.zeros((1, 28, 28, 3), np.uint8)))))
 
 
+def test_per_patch_matches_numpy_and_ignores_each_patchs_brightness_and_contrast():
+    cfg = PatchProjConfig(image_size=28, input_norm="per_patch")
+    enc = PatchProjEncoder(cfg)
+    assert enc.name == "patchproj_lcn"
+    rng = np.random.default_rng(1)
+    img = rng.integers(20, 120, size=(2, 28, 28, 3)).astype(np.uint8)
+    np.testing.assert_allclose(enc(img), _reference(img, cfg), atol=2e-4)
+    # Each of the four 14 x 14 patches on its own affine map (gain 2 or 0.5, offsets): exact in
+    # uint8 for these values; tokens move only by the std floor's share.
+    out = img.astype(np.int64).copy()
+    for (i, j), (g, o) in zip(((0, 0), (0, 14), (14, 0), (14, 14)), ((2, 10), (1, 100), (2, 0), (1, -20))):
+        out[:, i:i + 14, j:j + 14] = g * out[:, i:i + 14, j:j + 14] + o
+    moved = out.astype(np.uint8)
+    assert np.array_equal(moved.astype(np.int64), out)
+    d_lcn = np.abs(np.asarray(enc(moved)) - np.asarray(enc(img))).max()
+    d_img = np.abs(np.asarray(PatchProjEncoder(PatchProjConfig(image_size=28, input_norm="per_image"))(moved))
+                   - np.asarray(PatchProjEncoder(PatchProjConfig(image_size=28, input_norm="per_image"))(img))).max()
+    assert d_lcn < 0.05 < d_img
+    # A uniform patch (and frame) stays finite.
+    assert np.all(np.isfinite(np.asarray(enc(np.full((1, 28, 28, 3), 7, np.uint8)))))
+
+
 def test_input_norm_is_part_of_the_identity():
     a = PatchProjEncoder(PatchProjConfig(image_size=28))
     b = PatchProjEncoder(PatchProjConfig(image_size=28, input_norm="per_image"))
-    assert a.weights_sha256 != b.weights_sha256
+    c = PatchProjEncoder(PatchProjConfig(image_size=28, input_norm="per_patch"))
+    assert len({a.weights_sha256, b.weights_sha256, c.weights_sha256}) == 3
     # the default keeps the old hash: the SHA-256 of the projection alone
     import hashlib
 

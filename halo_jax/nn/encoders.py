@@ -7,6 +7,7 @@
 | `dinov2_vitl14` | DINOv2 ViT-L/14 -> (256, 1024)                                 | `.pth`/safetensors |
 | `patchproj`     | cheap built-in: fixed random projection of 14x14 RGB patches  | none (seeded)      |
 | `patchproj_std` | `patchproj` on each image standardised by its own statistics   | none (seeded)      |
+| `patchproj_lcn` | `patchproj` on each patch standardised by its own statistics   | none (seeded)      |
 
 `patchproj` (ours, for demos and tests where no DINOv2 weights exist) has the output shape of
 ViT-S/14: each 14 x 14 x 3 patch of the ImageNet-normalised image is projected by a fixed
@@ -16,7 +17,10 @@ layer-normalised without affine parameters, like DINOv2's normed tokens. With
 `PatchProjConfig.input_norm = 'per_image'` (the encoder named `patchproj_std`) each image is
 instead standardised by its own channel means and pixel std before the projection (the same in
 feature extraction, the closed loop and the drive node, since all of them build the encoder from
-its name). It sees colour and
+its name); with `'per_patch'` (`patchproj_lcn`, local contrast normalisation) each patch is
+standardised by the mean and std of its own pixels and channels, so a change of brightness or
+contrast that is uniform over a patch leaves its token alone (what is left of colour is each
+channel's difference from the patch's mean). It sees colour and
 texture at patch resolution and nothing semantic. Its "weights hash" is the SHA-256 of the
 projection matrix, so a change of the generator is caught like a change of weights.
 
@@ -39,7 +43,7 @@ from halo_jax.errors import InputError
 
 DINOV2_ENCODERS = {"dinov2_vits14": "vits14", "dinov2_vitb14": "vitb14", "dinov2_vitl14": "vitl14"}
 # The built-in encoders by name -> their `PatchProjConfig.input_norm`.
-PATCHPROJ_ENCODERS = {"patchproj": "imagenet", "patchproj_std": "per_image"}
+PATCHPROJ_ENCODERS = {"patchproj": "imagenet", "patchproj_std": "per_image", "patchproj_lcn": "per_patch"}
 ENCODER_NAMES = (*DINOV2_ENCODERS, *PATCHPROJ_ENCODERS)
 
 
@@ -58,11 +62,15 @@ class PatchProjConfig:
     input_norm: str = "imagenet"
     """'imagenet': ImageNet's fixed channel mean and std (as DINOv2's input); 'per_image': each
     image standardised by its own channel means and its pixels' std, so a global change of
-    exposure (a dark frame) does not move the features; part of the weights hash."""
+    exposure (a dark frame) does not move the features; 'per_patch': each patch standardised by
+    the mean and std of its own pixels and channels (floor 0.01 of the full scale, ours), so
+    neither does a change of brightness or contrast uniform over a patch; part of the weights
+    hash."""
 
     def __post_init__(self):
-        if self.input_norm not in ("imagenet", "per_image"):
-            raise ValueError(f"PatchProjConfig.input_norm: expected 'imagenet' or 'per_image', got {self.input_norm!r}")
+        if self.input_norm not in ("imagenet", "per_image", "per_patch"):
+            raise ValueError("PatchProjConfig.input_norm: expected 'imagenet', 'per_image' or 'per_patch', "
+                             f"got {self.input_norm!r}")
 
 
 def sincos_2d(grid: int, dim: int) -> np.ndarray:
@@ -88,19 +96,21 @@ def _patchproj_arrays(config: PatchProjConfig) -> tuple[np.ndarray, np.ndarray]:
     return proj, pos
 
 
-@functools.partial(jax.jit, static_argnames=("patch_size", "per_image"))
-def _patchproj_apply(proj, pos, images, *, patch_size: int, per_image: bool = False):
+@functools.partial(jax.jit, static_argnames=("patch_size", "input_norm"))
+def _patchproj_apply(proj, pos, images, *, patch_size: int, input_norm: str = "imagenet"):
     """proj (P*P*3, D), pos (N, D), images uint8 (B, S, S, 3) -> (B, N, D) float32."""
     from halo_jax.nn.dinov2 import IMAGENET_MEAN, IMAGENET_STD
 
     b, h, w, _ = images.shape
     p = patch_size
     x = images.astype(jnp.float32) * (1.0 / 255.0)
-    if per_image:  # the floor keeps a uniform (black) frame finite
+    if input_norm == "per_image":  # the floor keeps a uniform (black) frame finite
         x = (x - x.mean((1, 2), keepdims=True)) / (x.std((1, 2, 3), keepdims=True) + 1e-3)
-    else:
+    elif input_norm == "imagenet":
         x = (x - jnp.asarray(IMAGENET_MEAN, jnp.float32)) / jnp.asarray(IMAGENET_STD, jnp.float32)
     x = x.reshape(b, h // p, p, w // p, p, 3).transpose(0, 1, 3, 2, 4, 5).reshape(b, (h // p) * (w // p), p * p * 3)
+    if input_norm == "per_patch":  # the floor keeps a uniform patch finite (and its noise small)
+        x = (x - x.mean(-1, keepdims=True)) / (x.std(-1, keepdims=True) + 1e-2)
     t = x @ proj + pos
     mu = t.mean(-1, keepdims=True)
     var = ((t - mu) ** 2).mean(-1, keepdims=True)
@@ -118,7 +128,8 @@ class PatchProjEncoder:
 
     @property
     def name(self) -> str:
-        """'patchproj' (ImageNet's input normalisation) or 'patchproj_std' (per image)."""
+        """'patchproj' (ImageNet's input normalisation), 'patchproj_std' (per image) or
+        'patchproj_lcn' (per patch)."""
         return next(n for n, norm in PATCHPROJ_ENCODERS.items() if norm == self.config.input_norm)
 
     @property
@@ -142,7 +153,7 @@ class PatchProjEncoder:
             raise ValueError(f"images: expected uint8 (B, {s}, {s}, 3), got {images.dtype} {tuple(images.shape)}")
         proj, pos = _patchproj_arrays(self.config)
         return _patchproj_apply(proj, pos, images, patch_size=self.config.patch_size,
-                                per_image=self.config.input_norm == "per_image")
+                                input_norm=self.config.input_norm)
 
 
 def load(name: str, weights: str | None = None, *, pos_interp: str = "auto"):
