@@ -133,3 +133,44 @@ def test_run_trials_compiles_once_per_policy_and_config():
     assert len(traces) == 1
     np.testing.assert_allclose(np.asarray(a[0].robot.pose), np.asarray(b[0].robot.pose))
     assert np.asarray(a[0].robot.pose)[1, 0] > 3.0
+
+
+def test_batched_episodes_equal_vmapped_episodes_and_each_seeds_own_run():
+    """One scan of the vmapped step gives what vmap(make_episode) gives (the same camera frames,
+    noise, pedestrians and policy carries), unseeded and for every seed. Two programs: floats to
+    rounding (1e-6; a wrong key or step order moves them far more, 4e-4 for reversed keys), the rest
+    exactly."""
+    from halo_jax.sim.loop import batched_episodes
+
+    def policy_of(p):  # a camera policy with a carry, its gain a parameter
+        def policy(obs, carry):
+            bright = jnp.mean(obs.image.astype(jnp.float32)) / 255.0
+            return jnp.stack([p * (0.4 + bright), 0.3 * jnp.sin(carry)]), carry + 1.0
+        return policy
+
+    cam = CameraConfig(fx=10.0, fy=10.0, cx=8.0, cy=6.0, width=16, height=12, height_m=0.5, pitch_rad=0.2)
+    cfg = SimConfig(camera=cam, max_steps=6)
+    # Two evaluation worlds with sensor noise (every step's key shows in its frame) and pedestrians.
+    ws = W.stack_worlds([F.make_world("eval_lowlight", 0), F.make_world("eval_crosswalk", 1)])
+    carries = jnp.asarray([0.0, 2.0])
+    keys = jax.random.split(jax.random.key(5), 2)
+    want = jax.jit(jax.vmap(make_episode(policy_of(jnp.float32(1.0)), cfg)))(ws, carries, keys)
+    got = jax.jit(batched_episodes(policy_of, cfg))(ws, carries, jnp.float32(1.0), keys)
+    def same(a, b):
+        a, b = np.asarray(a), np.asarray(b)
+        if a.dtype.kind == "f":
+            np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-6)
+        else:
+            np.testing.assert_array_equal(b, a)
+
+    for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got)):
+        same(a, b)
+    gains = jnp.asarray([0.5, 1.5])
+    seeded = jax.jit(batched_episodes(policy_of, cfg, seeded=True))(ws, carries, gains, keys)
+    for s in range(2):
+        own = jax.jit(jax.vmap(make_episode(policy_of(gains[s]), cfg)))(ws, carries, keys)
+        for a, b in zip(jax.tree.leaves(own), jax.tree.leaves(seeded)):
+            same(a, np.asarray(b)[s])
+    # The seeds drove differently, and the trace's time axis is after (S, N).
+    assert seeded[1].pose.shape == (2, 2, 6, 3)
+    assert not np.allclose(np.asarray(seeded[0].robot.pose[0]), np.asarray(seeded[0].robot.pose[1]))
