@@ -7,8 +7,8 @@
 Changes only what is asked (every other value is the preset's), records the changes in the run's
 `variant.json` and runs the whole pipeline into `--out` (resumable as `halo-jax benchmark` is: the
 same command again skips the finished stages). For experiments that isolate one difference
-between two presets (docs/benchmark.md). Bad input (an unknown preset, a count below 1, an `--out`
-that is a file) is one stderr line and exit code 2.
+between two presets (docs/benchmark.md). Bad input (an unknown preset, a count below 1, a size
+the preset's configs refuse, an `--out` that is a file) is one stderr line and exit code 2.
 """
 
 from __future__ import annotations
@@ -34,6 +34,36 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit 2 (no usage block)
         print(f"{self.prog}: {message}", file=sys.stderr)
         sys.exit(2)
+
+
+def _variant(p, a):
+    """(the preset with `a`'s changes, {changed field: value}); InputError for a bad combination."""
+    from halo_jax.errors import InputError
+
+    changes = {}
+    drives = {k: v for k, v in (("expert_drives", a.expert_drives), ("danger_drives", a.danger_drives)) if v}
+    if drives:
+        p = dataclasses.replace(p, drives=dataclasses.replace(p.drives, **drives))
+        changes.update({f"drives.{k}": v for k, v in drives.items()})
+    if a.policy_steps:
+        p = dataclasses.replace(p, iql=dataclasses.replace(p.iql, steps=a.policy_steps),
+                                td3bc=dataclasses.replace(p.td3bc, steps=a.policy_steps))
+        changes.update({"iql.steps": a.policy_steps, "td3bc.steps": a.policy_steps})
+    if a.encoder:
+        from halo_jax.nn.encoders import PATCHPROJ_ENCODERS
+
+        if a.encoder not in PATCHPROJ_ENCODERS or not p.encoder.startswith("patchproj"):
+            raise InputError(f"--encoder: one of {', '.join(PATCHPROJ_ENCODERS)} on a patchproj preset, "
+                             f"got {a.encoder!r}")
+        model = dataclasses.replace(p.reward.model, encoder=a.encoder)
+        trunk = dataclasses.replace(p.networks.trunk, encoder=a.encoder)
+        p = dataclasses.replace(p, encoder=a.encoder, reward=dataclasses.replace(p.reward, model=model),
+                                networks=dataclasses.replace(p.networks, trunk=trunk))
+        changes["encoder"] = a.encoder
+    if a.reward_epochs:
+        p = dataclasses.replace(p, reward=dataclasses.replace(p.reward, epochs=a.reward_epochs))
+        changes["reward.epochs"] = a.reward_epochs
+    return p, changes
 
 
 def main(argv=None) -> int:
@@ -63,29 +93,11 @@ def main(argv=None) -> int:
     except InputError as err:
         print(err, file=sys.stderr)
         return 2
-    changes = {}
-    drives = {k: v for k, v in (("expert_drives", a.expert_drives), ("danger_drives", a.danger_drives)) if v}
-    if drives:
-        p = dataclasses.replace(p, drives=dataclasses.replace(p.drives, **drives))
-        changes.update({f"drives.{k}": v for k, v in drives.items()})
-    if a.policy_steps:
-        p = dataclasses.replace(p, iql=dataclasses.replace(p.iql, steps=a.policy_steps),
-                                td3bc=dataclasses.replace(p.td3bc, steps=a.policy_steps))
-        changes.update({"iql.steps": a.policy_steps, "td3bc.steps": a.policy_steps})
-    if a.encoder:
-        from halo_jax.nn.encoders import PATCHPROJ_ENCODERS
-
-        if a.encoder not in PATCHPROJ_ENCODERS or not p.encoder.startswith("patchproj"):
-            print(f"--encoder: one of {', '.join(PATCHPROJ_ENCODERS)} on a patchproj preset, got {a.encoder!r}",
-                  file=sys.stderr)
-            return 2
-        p = dataclasses.replace(
-            p, encoder=a.encoder, reward=dataclasses.replace(p.reward, model=dataclasses.replace(p.reward.model, encoder=a.encoder)),
-            networks=dataclasses.replace(p.networks, trunk=dataclasses.replace(p.networks.trunk, encoder=a.encoder)))
-        changes["encoder"] = a.encoder
-    if a.reward_epochs:
-        p = dataclasses.replace(p, reward=dataclasses.replace(p.reward, epochs=a.reward_epochs))
-        changes["reward.epochs"] = a.reward_epochs
+    try:
+        p, changes = _variant(p, a)  # the configs check themselves (e.g. steps per call)
+    except (InputError, ValueError) as err:
+        print(err, file=sys.stderr)
+        return 2
     try:
         run_benchmark(p, out, progress=not a.no_progress, log=print)
     except InputError as err:
