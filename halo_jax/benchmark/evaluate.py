@@ -295,12 +295,11 @@ def run_seeds(factory: Callable, params, worlds, key, config, carries=None):
 
 def seed_records(final, trace, config) -> list[dict]:
     """Per-seed host records (`trial_record`) of `run_seeds`' output."""
-    # To the host once, then sliced in NumPy: slicing device arrays dispatches one small program
-    # per array per seed.
-    final, trace = jax.device_get((final, trace))
-    s = int(final.step.shape[0])
-    return [trial_record(jax.tree.map(lambda x: x[i], final), jax.tree.map(lambda x: x[i], trace), config)
-            for i in range(s)]
+    # Only what a record reads, to the host once, then sliced in NumPy: slicing device arrays
+    # dispatches one small program per array per seed.
+    pose, last, steps, reached, collided = jax.device_get(
+        (trace.pose, final.robot.pose, final.step, final.reached, final.collided))
+    return [_record(pose[i], last[i], steps[i], reached[i], collided[i], config.dt) for i in range(steps.shape[0])]
 
 
 def run_method(policy: Callable, worlds, carries, key, config):
@@ -317,11 +316,14 @@ def run_method(policy: Callable, worlds, carries, key, config):
 
 def trial_record(final, trace, config) -> dict:
     """Host arrays of a batch of finished trials (see `run_method`)."""
-    path = np.concatenate([np.asarray(trace.pose)[:, :, :2], np.asarray(final.robot.pose)[:, None, :2]], axis=1)
-    steps = np.asarray(final.step)
-    return {"path": np.asarray(path, np.float32), "reached": np.asarray(final.reached),
-            "collided": np.asarray(final.collided), "steps": steps,
-            "time_s": steps.astype(np.float64) * config.dt}
+    return _record(np.asarray(trace.pose), np.asarray(final.robot.pose), np.asarray(final.step),
+                   np.asarray(final.reached), np.asarray(final.collided), config.dt)
+
+
+def _record(poses, last_pose, steps, reached, collided, dt: float) -> dict:
+    path = np.concatenate([poses[:, :, :2], last_pose[:, None, :2]], axis=1)
+    return {"path": np.asarray(path, np.float32), "reached": reached, "collided": collided, "steps": steps,
+            "time_s": steps.astype(np.float64) * dt}
 
 
 @jax.jit
