@@ -21,9 +21,12 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 # XLA:CPU's MLIR fusion emitters spend most of a small program's compile time; its older
 # LLVM emitters compile the same programs with the same float32 semantics in about a third less
-# CPU time (tests/README.md gives the figures). Added to, never replacing, the user's flags.
-if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
+# CPU time. Each program's LLVM module is also generated in one piece rather than split for
+# codegen threads: the two workers keep both cores busy, and the split costs CPU of its own
+# (tests/README.md gives the figures). Added to, never replacing, the user's flags.
+for _flag, _value in (("xla_cpu_use_fusion_emitters", "false"), ("xla_cpu_parallel_codegen_split_count", "1")):
+    if _flag not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --{_flag}={_value}").strip()
 os.environ.setdefault("MPLBACKEND", "Agg")
 if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
     # Made by the first process of the session (the xdist controller, or the only process with
@@ -265,16 +268,27 @@ def fast_compile():
     jax.config.update("jax_disable_most_optimizations", old)
 
 
+def _optimised_xla():
+    old = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", False)
+    yield
+    jax.config.update("jax_disable_most_optimizations", old)
+
+
 @pytest.fixture(scope="module")
 def xla_optimized():
     """Compile with XLA's optimisation passes ON for the module (`pytestmark =
     pytest.mark.usefixtures("xla_optimized")`); restored afterwards. For the few modules whose
     programs run far longer than they compile (closed-loop simulations of hundreds of steps):
     there the unoptimised code costs more running than the passes cost compiling."""
-    old = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", False)
-    yield
-    jax.config.update("jax_disable_most_optimizations", old)
+    yield from _optimised_xla()
+
+
+@pytest.fixture
+def xla_optimized_test():
+    """`xla_optimized` for one test (`@pytest.mark.usefixtures("xla_optimized_test")`), where
+    the rest of its module compiles faster without the passes."""
+    yield from _optimised_xla()
 
 
 class TrainingData:

@@ -17,6 +17,8 @@ def test_help_lists_registered_commands(capsys):
     assert len(build_parser()._subparsers._group_actions[0].choices) >= len(COMMAND_MODULES)
 
 
+# The workload runs 17 calls of 25,600 masks: unoptimised, that takes ~10 s; optimised ~1 s.
+@pytest.mark.usefixtures("xla_optimized_test")
 def test_bench_masks_json(capsys):
     assert main(["bench", "masks", "--json"]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

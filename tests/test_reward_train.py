@@ -142,7 +142,8 @@ _SHARD_SCRIPT = """
 import os
 # Four host devices, with the suite's compiler setting (tests/conftest.py; the two programs
 # compared below are compiled with the same emitters).
-os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4 --xla_cpu_use_fusion_emitters=false"
+os.environ["XLA_FLAGS"] = ("--xla_force_host_platform_device_count=4 --xla_cpu_use_fusion_emitters=false "
+                           "--xla_cpu_parallel_codegen_split_count=1")
 os.environ["JAX_PLATFORMS"] = "cpu"
 import jax, jax.numpy as jnp, numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P

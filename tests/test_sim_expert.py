@@ -8,8 +8,7 @@ import pytest
 from halo_jax.robots import RobotConfig
 from halo_jax.sim import families as F
 from halo_jax.sim import world as W
-from halo_jax.sim.expert import (cost_to_go, cut_danger_trace, danger_init, expert_init, make_danger_policy,
-                                 make_expert_policy)
+from halo_jax.sim.expert import cost_to_go, cut_danger_trace, danger_init, make_danger_policy, run_expert
 from halo_jax.sim.loop import SimConfig, make_episode
 from halo_jax.sim.oracle import time_to_collision
 
@@ -55,9 +54,7 @@ def test_expert_reaches_the_goal_without_collision_in_every_training_family():
     worlds = [F.make_world(f, s) for f in W.TRAIN_FAMILIES for s in seeds]
     ws = W.stack_worlds(worlds)
     cfg = SimConfig(camera=None, max_steps=420)
-    carry = jax.vmap(lambda w: expert_init(w, ROBOT))(ws)
-    episode = jax.jit(jax.vmap(make_episode(make_expert_policy(ROBOT, dt=cfg.dt), cfg)))
-    final, trace, _ = episode(ws, carry, jax.random.split(jax.random.key(0), len(worlds)))
+    final, trace = run_expert(ws, jax.random.key(0), ROBOT, cfg)
     reached = np.asarray(final.reached)
     collided = np.asarray(final.collided)
     assert reached.all(), [(w_, bool(r)) for w_, r in zip([f"{f}/{s}" for f in W.TRAIN_FAMILIES for s in seeds], reached)]
