@@ -574,3 +574,37 @@ def test_reward_experiments_ceilings_read_the_source_asked_for(tiny_run, capsys)
     assert mod.main(["ceilings", "--run", str(out), "--preset", "nope"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--preset: 'nope'" in err[0]
+
+
+def test_halo_dwa_influence_drives_the_runs_trials_and_counts_its_steps(tiny_run):
+    """experiments/halo_dwa_influence.py on the tiny run: its drive is the run's HALO + DWA (the
+    same steps and successes as trials.npz), it counts exactly the running steps, and the share of
+    choices the reward changed is 0 with a constant reward and above 0 with one scaled up."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "halo_dwa_influence.py"
+    spec = importlib.util.spec_from_file_location("halo_dwa_influence", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out, _, _ = tiny_run
+    ctx = mod.load_run(out)
+    got = mod.influence(ctx)
+    assert got["robot"] == "husky" and got["same_steps_as_the_run"] == 1.0
+    with np.load(out / "eval" / "trials.npz") as z:
+        steps = z["halo_dwa/steps"]
+    trials = get_preset("tiny").eval.trials
+    for i, s in enumerate(get_preset("tiny").eval.scenarios):
+        row = got["scenarios"][s]
+        assert row["success_pct"] == row["success_pct_in_the_run"]
+        assert row["steps"] == int(steps[:, i * trials:(i + 1) * trials].sum())
+        assert 0.0 <= row["steps_where_the_reward_changed_the_choice_pct"] <= 100.0
+    # A reward that is the same for every candidate changes nothing; one scaled up 1e4 x does.
+    flat = jax.tree.map(np.zeros_like, ctx["params"])
+    big = jax.tree_util.tree_map_with_path(
+        lambda k, x: x * 1e4 if "head_out" in jax.tree_util.keystr(k) else x, ctx["params"])
+    for params, changed in ((flat, False), (big, True)):
+        rows = mod.influence(ctx, params)["scenarios"].values()
+        assert all((r["mean_lambda_reward_spread"] == 0.0) != changed for r in rows)
+        assert any(r["steps_where_the_reward_changed_the_choice_pct"] > 0 for r in rows) == changed
+    assert mod.main(["--run", str(out), "--robot", "spot"]) == 2

@@ -37,3 +37,21 @@ def test_preset_variant_bad_input_is_one_line_exit_2(tmp_path):
         assert p.returncode == 2 and len(lines) == 1 and needle in lines[0], (args, p.stderr)
         assert "Traceback" not in p.stderr
     assert not (tmp_path / "o").exists() and afile.read_text() == "keep me"
+
+
+def test_halo_dwa_influence_bad_input_is_one_line_exit_2(tmp_path):
+    """No finished run, or a robot the run did not drive: one line naming it, exit 2 (the
+    drive itself: test_benchmark_pipeline's test on the tiny run)."""
+    script = str(ROOT / "experiments" / "halo_dwa_influence.py")
+    (tmp_path / "half").mkdir()
+    (tmp_path / "half" / "manifest.json").write_text("{not json")
+    (tmp_path / "half" / "eval").mkdir()
+    for name in ("results.json", "worlds.npz"):
+        (tmp_path / "half" / "eval" / name).write_text("{}")
+    for args, needle in ((["--run", tmp_path / "none"], "manifest.json: missing"),
+                         (["--run", tmp_path / "half"], "manifest.json: not a benchmark run"),
+                         (["--run", tmp_path / "half", "--nope"], "--nope")):
+        p = subprocess.run([sys.executable, script, *map(str, args)], capture_output=True, text=True, timeout=120)
+        lines = p.stderr.strip().splitlines()
+        assert p.returncode == 2 and len(lines) == 1 and needle in lines[0], (args, p.stderr)
+        assert "Traceback" not in p.stderr
