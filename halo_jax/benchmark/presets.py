@@ -379,14 +379,16 @@ def _demo() -> BenchmarkPreset:
 
 
 def _standard() -> BenchmarkPreset:
-    """The demo's encoder and networks with 1.5x the drives, twice the policy updates, 10 trials
-    per seed and scenario, S = 5 and the whole ladder (all ours)."""
+    """The demo's encoder, networks and reward training with 1.5x the drives, twice the policy
+    updates, 10 trials per seed and scenario, S = 5 on both robots and the whole ladder (all ours)."""
     demo = _demo()
     loop = dict(steps=3000, batch_size=256, updates_per_call=100, eval_every=500, checkpoint_every=1500)
     return dataclasses.replace(
         demo, name="standard", seeds=5, ladder=LADDER,
         drives=dataclasses.replace(demo.drives, expert_drives=24, danger_drives=12),
-        reward=dataclasses.replace(demo.reward, epochs=22, plot_every=5),
+        # The demo's 12 reward epochs (the warm-up and one cosine cycle). 22 (two cycles) took the
+        # two reward stages 21 of the run's 63.5 min, for a mean validation top-1 of 0.608 against
+        # 0.601 after 12 (the same five seeds and drives; docs/benchmark.md).
         iql=PolicyTrainConfig(algo="iql", **loop),
         td3bc=PolicyTrainConfig(algo="td3bc", **loop),
         eval=dataclasses.replace(demo.eval, trials=10, other_robot_seeds=None),
