@@ -1,6 +1,6 @@
 """Does the learned reward steer HALO + DWA? How often it changes the planner's choice, per scenario.
 
-    python experiments/halo_dwa_influence.py --run results/demo [--robot husky]
+    python experiments/halo_dwa_influence.py --run results/demo [--robot husky] [--lambda-halo 1.0]
 
 HALO + DWA picks the candidate of least J = J_DWA(without obstacle) + k_v (1 - v / v_max)
 - lambda_halo R_HALO (`halo_jax.planning.dwa.make_halo_dwa`). This drives the run's own HALO + DWA
@@ -12,6 +12,8 @@ steps where the reward changed the choice, the mean over steps of lambda_halo ti
 the candidates' rewards (max - min) and of the cost gap between the best and second-best candidate
 without the reward. A reward whose spread stays below that gap cannot change any choice: the
 planner is then goal-seeking DWA without obstacles, whatever the reward model learned.
+`--lambda-halo` drives with another weight of the reward than the run's (an experiment on the
+planner, not the benchmark's HALO + DWA: the run's own success is printed beside it).
 
 Bad input (no finished run, a robot the run did not drive, a run of another evaluation or planner
 configuration than its preset's) is one stderr line and exit code 2.
@@ -26,6 +28,16 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+
+def _weight(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (x >= 0.0 and x < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite weight >= 0, got {text}")
+    return x
 
 
 class _Parser(argparse.ArgumentParser):
@@ -69,7 +81,7 @@ def counting_factory(model_config, camera, *, robot, dwa_config, encoder):
     return factory
 
 
-def load_run(run, robot_name=None):
+def load_run(run, robot_name=None, lambda_halo=None):
     """What the drive needs from a finished run: -> dict (preset, robot, worlds, seeds, stacked reward
     parameters, the jitted seeds x trials closed loop, ...); InputError names what is wrong."""
     from halo_jax.errors import InputError
@@ -104,6 +116,8 @@ def load_run(run, robot_name=None):
     for field in ("eval", "dwa"):
         if json.loads(json.dumps(p.to_dict()[field])) != config.get(field):
             raise InputError(f"{manifest_path}: config.{field}: the run's differs from the {name} preset's")
+    if lambda_halo is not None:
+        p = dataclasses.replace(p, dwa=dataclasses.replace(p.dwa, lambda_halo=float(lambda_halo)))
     seeds = list(robot_seeds[robot_name])
     bundles = [run / "bundles" / f"reward_seed{s}.msgpack" for s in seeds]
     rb = read_reward_bundle(bundles[0])
@@ -156,11 +170,13 @@ def main(argv=None) -> int:
     ap = _Parser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", required=True, help="a finished benchmark run directory")
     ap.add_argument("--robot", default=None, help="an evaluation robot of the run (default: the headline one)")
+    ap.add_argument("--lambda-halo", type=_weight, default=None,
+                    help="drive with this weight of the reward instead of the run's (an experiment)")
     a = ap.parse_args(argv)
     from halo_jax.errors import InputError
 
     try:
-        ctx = load_run(a.run, a.robot)
+        ctx = load_run(a.run, a.robot, a.lambda_halo)
     except InputError as err:
         print(err, file=sys.stderr)
         return 2

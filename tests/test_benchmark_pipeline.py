@@ -608,3 +608,6 @@ def test_halo_dwa_influence_drives_the_runs_trials_and_counts_its_steps(tiny_run
         assert all((r["mean_lambda_reward_spread"] == 0.0) != changed for r in rows)
         assert any(r["steps_where_the_reward_changed_the_choice_pct"] > 0 for r in rows) == changed
     assert mod.main(["--run", str(out), "--robot", "spot"]) == 2
+    # --lambda-halo reweights the reward in the planner it drives (compiled only when driven).
+    assert ctx["preset"].dwa.lambda_halo == get_preset("tiny").dwa.lambda_halo
+    assert mod.load_run(out, lambda_halo=0.5)["preset"].dwa.lambda_halo == 0.5

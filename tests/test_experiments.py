@@ -50,7 +50,9 @@ def test_halo_dwa_influence_bad_input_is_one_line_exit_2(tmp_path):
         (tmp_path / "half" / "eval" / name).write_text("{}")
     for args, needle in ((["--run", tmp_path / "none"], "manifest.json: missing"),
                          (["--run", tmp_path / "half"], "manifest.json: not a benchmark run"),
-                         (["--run", tmp_path / "half", "--nope"], "--nope")):
+                         (["--run", tmp_path / "half", "--nope"], "--nope"),
+                         (["--run", tmp_path / "half", "--lambda-halo", "-1"], "--lambda-halo"),
+                         (["--run", tmp_path / "half", "--lambda-halo", "nan"], "--lambda-halo")):
         p = subprocess.run([sys.executable, script, *map(str, args)], capture_output=True, text=True, timeout=120)
         lines = p.stderr.strip().splitlines()
         assert p.returncode == 2 and len(lines) == 1 and needle in lines[0], (args, p.stderr)
