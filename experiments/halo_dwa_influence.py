@@ -27,6 +27,8 @@ import json
 import sys
 from pathlib import Path
 
+from halo_jax.errors import OneLineParser
+
 import numpy as np
 
 
@@ -38,12 +40,6 @@ def _weight(text: str) -> float:
     if not (x >= 0.0 and x < float("inf")):
         raise argparse.ArgumentTypeError(f"expected a finite weight >= 0, got {text}")
     return x
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2 (no usage block)
-        print(f"{self.prog}: {message}", file=sys.stderr)
-        sys.exit(2)
 
 
 def counting_factory(model_config, camera, *, robot, dwa_config, encoder):
@@ -167,7 +163,7 @@ def influence(ctx: dict, params=None) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = _Parser(description=__doc__.split("\n\n")[0])
+    ap = OneLineParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", required=True, help="a finished benchmark run directory")
     ap.add_argument("--robot", default=None, help="an evaluation robot of the run (default: the headline one)")
     ap.add_argument("--lambda-halo", type=_weight, default=None,

@@ -19,6 +19,8 @@ import json
 import sys
 from pathlib import Path
 
+from halo_jax.errors import OneLineParser
+
 
 def _count(text: str) -> int:
     try:
@@ -28,12 +30,6 @@ def _count(text: str) -> int:
     if n < 1:
         raise argparse.ArgumentTypeError(f"expected a count >= 1, got {n}")
     return n
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2 (no usage block)
-        print(f"{self.prog}: {message}", file=sys.stderr)
-        sys.exit(2)
 
 
 def _variant(p, a):
@@ -67,7 +63,7 @@ def _variant(p, a):
 
 
 def main(argv=None) -> int:
-    ap = _Parser(prog="preset_variant.py", description=__doc__.split("\n\n")[0])
+    ap = OneLineParser(prog="preset_variant.py", description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="demo")
     ap.add_argument("--out", required=True)
     ap.add_argument("--expert-drives", type=_count, default=None, help="DriveConfig.expert_drives")
