@@ -27,9 +27,9 @@ import json
 import sys
 from pathlib import Path
 
-from halo_jax.errors import OneLineParser
-
 import numpy as np
+
+from halo_jax.errors import InputError, OneLineParser
 
 
 def _weight(text: str) -> float:
@@ -80,8 +80,6 @@ def counting_factory(model_config, camera, *, robot, dwa_config, encoder):
 def load_run(run, robot_name=None, lambda_halo=None):
     """What the drive needs from a finished run: -> dict (preset, robot, worlds, seeds, stacked reward
     parameters, the jitted seeds x trials closed loop, ...); InputError names what is wrong."""
-    from halo_jax.errors import InputError
-
     run = Path(run)
     manifest_path, results_path = run / "manifest.json", run / "eval" / "results.json"
     for path in (manifest_path, results_path, run / "eval" / "worlds.npz"):
@@ -169,8 +167,6 @@ def main(argv=None) -> int:
     ap.add_argument("--lambda-halo", type=_weight, default=None,
                     help="drive with this weight of the reward instead of the run's (an experiment)")
     a = ap.parse_args(argv)
-    from halo_jax.errors import InputError
-
     try:
         ctx = load_run(a.run, a.robot, a.lambda_halo)
     except InputError as err:
