@@ -32,7 +32,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from halo_jax.benchmark import evaluate as E
-    from halo_jax.benchmark.pipeline import BenchmarkContext, _episode_dirs, _key, make_encoder
+    from halo_jax.benchmark.pipeline import BenchmarkContext, _episode_dirs, evaluation_key, make_encoder
     from halo_jax.benchmark.presets import get_preset
     from halo_jax.benchmark.table import SCENARIOS
     from halo_jax.data.episode import read_episode
@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     ev, robot = p.eval, p.robot_config
     worlds = E.evaluation_worlds(ev, robot)
     n = int(worlds.start.shape[0])
-    key = _key(ev.seed, 20)
+    key = evaluation_key(ev)
     expert = E.trial_record(*run_expert(worlds, key, robot, E.sim_config(ev, robot, None)), E.sim_config(ev, robot, None))
     encoder = make_encoder(p)
     for name, row in rows.items():

@@ -49,6 +49,7 @@ def counting_factory(model_config, camera, *, robot, dwa_config, encoder):
     gap between the best and second-best candidate]."""
     import jax.numpy as jnp
 
+    from halo_jax.benchmark import evaluate as E
     from halo_jax.nn.reward_model import RewardModel
     from halo_jax.planning.dwa import make_halo_dwa
 
@@ -63,7 +64,7 @@ def counting_factory(model_config, camera, *, robot, dwa_config, encoder):
         step = make_halo_dwa(dwa_config, robot, reward_fn)
 
         def policy(obs, carry):
-            state = jnp.concatenate([jnp.zeros(3, jnp.float32), obs.velocity.astype(jnp.float32)])
+            state = E._planner_state(obs)
             action, info = step(state, obs.image, obs.goal)
             _, info0 = no_reward(state, obs.image, obs.goal)
             costs0 = jnp.sort(jnp.where(jnp.isfinite(info0["costs"]), info0["costs"], jnp.inf))
@@ -135,12 +136,12 @@ def influence(ctx: dict, params=None) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from halo_jax.benchmark.pipeline import _key
+    from halo_jax.benchmark.pipeline import evaluation_key
 
     p, worlds = ctx["preset"], ctx["worlds"]
     ev = p.eval
     n = int(worlds.start.shape[0])
-    keys = jax.random.split(_key(ev.seed, 20), n)  # the pipeline's evaluation key, split per trial
+    keys = jax.random.split(evaluation_key(ev), n)
     params = ctx["params"] if params is None else params
     final, _, counts = ctx["drive"](worlds, jnp.zeros((n, 4), jnp.float32), params, keys)
     reached, counts, steps = np.asarray(final.reached), np.asarray(counts), np.asarray(final.step)  # (S, N, ...)

@@ -151,7 +151,7 @@ def closed_loop(preset, nets, actors, n_seeds, enc):
     import jax.numpy as jnp
 
     from halo_jax.benchmark import evaluate as E
-    from halo_jax.benchmark.pipeline import _key
+    from halo_jax.benchmark.pipeline import evaluation_key
     from halo_jax.sim.expert import run_expert
     from halo_jax.sim.loop import _trial_runner
     from halo_jax.sim.world import stack_worlds, unstack_world
@@ -159,7 +159,7 @@ def closed_loop(preset, nets, actors, n_seeds, enc):
     ev, robot = preset.eval, preset.robot_config
     worlds = E.evaluation_worlds(ev, robot)
     n = int(worlds.start.shape[0])
-    key = _key(ev.seed, 20)  # the benchmark's evaluation key: the same trials as its table
+    key = evaluation_key(ev)  # the same trials as the benchmark's table
     ecfg = E.sim_config(ev, robot, None)
     expert = E.trial_record(*run_expert(worlds, key, robot, ecfg), ecfg)
     scale = nets.config.action_scale

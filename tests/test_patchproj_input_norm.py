@@ -52,8 +52,8 @@ def test_per_patch_matches_numpy_and_ignores_each_patchs_brightness_and_contrast
     moved = out.astype(np.uint8)
     assert np.array_equal(moved.astype(np.int64), out)
     d_lcn = np.abs(np.asarray(enc(moved)) - np.asarray(enc(img))).max()
-    d_img = np.abs(np.asarray(PatchProjEncoder(PatchProjConfig(image_size=28, input_norm="per_image"))(moved))
-                   - np.asarray(PatchProjEncoder(PatchProjConfig(image_size=28, input_norm="per_image"))(img))).max()
+    per_image = PatchProjEncoder(PatchProjConfig(image_size=28, input_norm="per_image"))
+    d_img = np.abs(np.asarray(per_image(moved)) - np.asarray(per_image(img))).max()
     assert d_lcn < 0.05 < d_img
     # A uniform patch (and frame) stays finite.
     assert np.all(np.isfinite(np.asarray(enc(np.full((1, 28, 28, 3), 7, np.uint8)))))

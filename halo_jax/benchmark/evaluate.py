@@ -167,15 +167,11 @@ def make_policy(method: str, *, robot: RobotConfig, dwa_config=None, dt: float =
 
         return make_expert_policy(robot, dt=dt), False
 
-    def planner_state(obs):
-        # The planner works in the robot frame: pose at the origin, goal as observed.
-        return jnp.concatenate([jnp.zeros(3, jnp.float32), obs.velocity.astype(jnp.float32)])
-
     if method == "dwa":
         step = make_dwa(dwa_config, robot, scan_angles(LidarConfig()))
 
         def dwa_policy(obs, carry):
-            action, _ = step(planner_state(obs), obs.scan, obs.goal)
+            action, _ = step(_planner_state(obs), obs.scan, obs.goal)
             return action, carry
 
         return dwa_policy, False
@@ -192,7 +188,7 @@ def make_policy(method: str, *, robot: RobotConfig, dwa_config=None, dt: float =
         step = make_halo_dwa(dwa_config, robot, reward_fn)
 
         def halo_dwa_policy(obs, carry):
-            action, _ = step(planner_state(obs), obs.image, obs.goal)
+            action, _ = step(_planner_state(obs), obs.image, obs.goal)
             return action, carry
 
         return halo_dwa_policy, True

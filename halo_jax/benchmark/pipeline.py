@@ -214,6 +214,12 @@ def _key(seed: int, *fold: int):
     return k
 
 
+def evaluation_key(eval_config):
+    """The closed loops' key (`jax.random.split(key, N)[i]` is trial i's): every method, and any
+    script that drives the benchmark's trials again, draws the same noise from it."""
+    return _key(eval_config.seed, 20)
+
+
 # ----------------------------------------------------------------------------- stages
 
 
@@ -687,7 +693,7 @@ def stage_evaluate(ctx: BenchmarkContext) -> dict:
     encoder = make_encoder(p, ctx.weights)
     methods = ("expert",) + tuple(ev.methods) + tuple(p.ladder)
     seeds = p.seed_list
-    key = _key(ev.seed, 20)
+    key = evaluation_key(ev)
     # The headline robot drives every seed; the others the first `other_robot_seeds` (all: None).
     n_other = len(seeds) if ev.other_robot_seeds is None else min(ev.other_robot_seeds, len(seeds))
     robot_seeds = {r: seeds if i == 0 else seeds[:n_other] for i, r in enumerate(robots)}

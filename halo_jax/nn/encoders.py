@@ -68,7 +68,7 @@ class PatchProjConfig:
     hash."""
 
     def __post_init__(self):
-        if self.input_norm not in ("imagenet", "per_image", "per_patch"):
+        if self.input_norm not in PATCHPROJ_ENCODERS.values():
             raise ValueError("PatchProjConfig.input_norm: expected 'imagenet', 'per_image' or 'per_patch', "
                              f"got {self.input_norm!r}")
 
