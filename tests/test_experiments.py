@@ -57,3 +57,43 @@ def test_halo_dwa_influence_bad_input_is_one_line_exit_2(tmp_path):
         lines = p.stderr.strip().splitlines()
         assert p.returncode == 2 and len(lines) == 1 and needle in lines[0], (args, p.stderr)
         assert "Traceback" not in p.stderr
+
+
+def _encoder_noise(*args):
+    return subprocess.run([sys.executable, str(ROOT / "experiments" / "encoder_noise.py"), *map(str, args)],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_encoder_noise_bad_input_is_one_line_exit_2():
+    for args, needle in ((["--preset", "nope"], "nope"), (["--encoders", "dinov2_vits14"], "--encoders"),
+                         (["--encoders", ","], "--encoders"), (["--layouts", "0"], "--layouts"),
+                         (["--poses", "x"], "--poses")):
+        p = _encoder_noise(*args)
+        lines = p.stderr.strip().splitlines()
+        assert p.returncode == 2 and len(lines) == 1 and needle in lines[0], (args, p.stderr)
+        assert "Traceback" not in p.stderr
+
+
+def test_encoder_noise_on_the_tiny_preset():
+    """A lit scenario without noise renders the same pixels twice (cosine 1); in low light the
+    smooth filters keep the tokens closer to their clean selves than the white ones do."""
+    import importlib.util
+    import json
+
+    spec = importlib.util.spec_from_file_location("encoder_noise", ROOT / "experiments" / "encoder_noise.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert mod.main(["--preset", "tiny", "--layouts", "2", "--poses", "2"]) == 0
+    r = json.loads(buf.getvalue())
+    assert r["mean_pixel"]["eval_crosswalk"]["degraded"] == r["mean_pixel"]["eval_crosswalk"]["clean"]
+    for name in ("patchproj_std", "patchproj_smooth"):
+        assert abs(r[name]["eval_crosswalk"]["degraded_vs_clean"] - 1.0) < 1e-6
+        assert -1.0 <= r[name]["eval_lowlight"]["between_frames"] <= 1.0
+    assert r["mean_pixel"]["eval_lowlight"]["degraded"] < 0.5 * r["mean_pixel"]["eval_lowlight"]["clean"]
+    assert (r["patchproj_std"]["eval_lowlight"]["degraded_vs_clean"]
+            < r["patchproj_smooth"]["eval_lowlight"]["degraded_vs_clean"] < 1.0)

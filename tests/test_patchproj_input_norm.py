@@ -1,10 +1,11 @@
-"""patchproj's per-image and per-patch input standardisation: NumPy references, invariance to
-exposure (per image) and to a patch's own brightness and contrast (per patch), their hashes."""
+"""patchproj's per-image and per-patch input standardisation and its smooth filters: NumPy
+references, invariance to exposure (per image) and to a patch's own brightness and contrast (per
+patch), robustness to pixel noise (smooth filters), their names and hashes."""
 
 import numpy as np
 import pytest
 
-from halo_jax.nn.encoders import PatchProjConfig, PatchProjEncoder, _patchproj_arrays
+from halo_jax.nn.encoders import PatchProjConfig, PatchProjEncoder, _patchproj_arrays, load, patchproj_config
 
 
 def _reference(images, cfg):
@@ -70,3 +71,57 @@ def test_input_norm_is_part_of_the_identity():
     assert a.weights_sha256 == hashlib.sha256(_patchproj_arrays(a.config)[0].tobytes()).hexdigest()
     with pytest.raises(ValueError, match="input_norm"):
         PatchProjConfig(input_norm="gamma")
+
+
+def _smooth_reference(cfg):
+    """The smooth projection by explicit sums: filter d of channel c at pixel (a, b) is
+    sum_ij w(a, i) w(b, j) f[i, j], w(a, i) proportional to exp(-(a - i)^2 / 2 sigma^2) and summing
+    to 1 over i, then every filter rescaled to the white filter's norm."""
+    p, s = cfg.patch_size, cfg.filter_sigma
+    rng = np.random.default_rng(cfg.seed)
+    white = rng.standard_normal((p * p * 3, cfg.dim)) / np.sqrt(p * p * 3)
+    f = white.reshape(p, p, 3, cfg.dim)
+    w = np.array([[np.exp(-(a - i) ** 2 / (2 * s * s)) for i in range(p)] for a in range(p)])
+    w = w / w.sum(1, keepdims=True)
+    g = np.zeros_like(f)
+    for a in range(p):
+        for b in range(p):
+            for i in range(p):
+                g[a, b] += w[a, i] * np.tensordot(w[b], f[i], axes=(0, 0))
+    g = g.reshape(white.shape)
+    return g * np.linalg.norm(white, axis=0) / np.linalg.norm(g, axis=0)
+
+
+def test_smooth_filters_match_explicit_sums_and_resist_pixel_noise():
+    cfg = patchproj_config("patchproj_smooth", 28)
+    assert cfg.input_norm == "per_image" and cfg.filter_sigma == 1.5
+    enc = PatchProjEncoder(cfg)
+    assert enc.name == "patchproj_smooth" and load("patchproj_smooth").name == "patchproj_smooth"
+    proj, _ = _patchproj_arrays(cfg)
+    np.testing.assert_allclose(proj, _smooth_reference(cfg), rtol=1e-5, atol=1e-7)
+    rng = np.random.default_rng(2)
+    # A smooth scene (ramps and two blocks), and the same scene darker and with sensor noise.
+    yy, xx = np.mgrid[0:28, 0:28] / 27.0
+    scene = np.stack([60 + 120 * yy, 80 + 100 * xx, 100 + 50 * yy * xx], -1)
+    scene[4:12, 6:20] = (200, 40, 40)
+    scene[16:26, 2:9] = (30, 160, 60)
+    img = np.clip(np.round(scene), 0, 255).astype(np.uint8)[None]
+    noisy = np.clip(np.round(0.3 * scene + rng.normal(0, 12.75, scene.shape)), 0, 255).astype(np.uint8)[None]
+    np.testing.assert_allclose(enc(img), _reference(img, cfg), atol=2e-4)  # the same encoder, smooth filters
+    white = PatchProjEncoder(patchproj_config("patchproj_std", 28))
+
+    def cos(e):
+        a, b = np.asarray(e(img))[0], np.asarray(e(noisy))[0]
+        return float(np.mean((a * b).sum(-1) / np.linalg.norm(a, axis=-1) / np.linalg.norm(b, axis=-1)))
+
+    assert cos(white) < 0.9 < cos(enc)
+
+
+def test_every_built_in_name_builds_its_own_encoder():
+    from halo_jax.nn.encoders import PATCHPROJ_ENCODERS
+
+    encs = {n: PatchProjEncoder(patchproj_config(n, 28)) for n in PATCHPROJ_ENCODERS}
+    assert {n: e.name for n, e in encs.items()} == {n: n for n in PATCHPROJ_ENCODERS}
+    assert len({e.weights_sha256 for e in encs.values()}) == len(encs)
+    with pytest.raises(ValueError, match="no built-in encoder"):
+        PatchProjConfig(input_norm="per_patch", filter_sigma=1.5)

@@ -325,14 +325,14 @@ def make_encoder(preset, weights: str | None = None):
     """The preset's frozen encoder: `patchproj` at `image_px`, DINOv2 from `weights`, or the
     `privileged` one (`BenchmarkPreset.privileged_view`: the renderer's geometry pooled per patch)."""
     from halo_jax.benchmark.presets import PRIVILEGED_ENCODER
-    from halo_jax.nn.encoders import DINOV2_ENCODERS, PATCHPROJ_ENCODERS, PatchProjConfig, PatchProjEncoder
+    from halo_jax.nn.encoders import DINOV2_ENCODERS, PATCHPROJ_ENCODERS, PatchProjEncoder, patchproj_config
 
     if preset.encoder == PRIVILEGED_ENCODER:
         from halo_jax.sim.privileged import PrivilegedConfig, PrivilegedEncoder
 
         return PrivilegedEncoder(PrivilegedConfig(image_size=preset.image_px))
     if preset.encoder in PATCHPROJ_ENCODERS:
-        return PatchProjEncoder(PatchProjConfig(image_size=preset.image_px, input_norm=PATCHPROJ_ENCODERS[preset.encoder]))
+        return PatchProjEncoder(patchproj_config(preset.encoder, preset.image_px))
     if preset.encoder in DINOV2_ENCODERS:
         if weights is None:
             raise InputError(f"--weights: the {preset.name} preset encodes frames with {preset.encoder}, which needs "

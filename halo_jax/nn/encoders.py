@@ -8,6 +8,7 @@
 | `patchproj`     | cheap built-in: fixed random projection of 14x14 RGB patches  | none (seeded)      |
 | `patchproj_std` | `patchproj` on each image standardised by its own statistics   | none (seeded)      |
 | `patchproj_lcn` | `patchproj` on each patch standardised by its own statistics   | none (seeded)      |
+| `patchproj_smooth` | `patchproj_std` with spatially smooth projection filters    | none (seeded)      |
 
 `patchproj` (ours, for demos and tests where no DINOv2 weights exist) has the output shape of
 ViT-S/14: each 14 x 14 x 3 patch of the ImageNet-normalised image is projected by a fixed
@@ -20,7 +21,12 @@ feature extraction, the closed loop and the drive node, since all of them build 
 its name); with `'per_patch'` (`patchproj_lcn`, local contrast normalisation) each patch is
 standardised by the mean and std of its own pixels and channels, so a change of brightness or
 contrast that is uniform over a patch leaves its token alone (what is left of colour is each
-channel's difference from the patch's mean). It sees colour and
+channel's difference from the patch's mean). `patchproj_smooth` is `patchproj_std` with smooth
+filters (`PatchProjConfig.filter_sigma`, ours): each filter of the projection, a 14 x 14 image
+per channel, is blurred by a Gaussian of `filter_sigma` pixels within its patch and rescaled to
+its former norm. White random filters weigh every spatial frequency alike, so pixel noise moves
+their tokens as much as the scene does; the patch embeddings of encoders trained on natural
+images put most of their weight on low frequencies, where the images' energy is. It sees colour and
 texture at patch resolution and nothing semantic. Its "weights hash" is the SHA-256 of the
 projection matrix, so a change of the generator is caught like a change of weights.
 
@@ -42,8 +48,11 @@ import numpy as np
 from halo_jax.errors import InputError
 
 DINOV2_ENCODERS = {"dinov2_vits14": "vits14", "dinov2_vitb14": "vitb14", "dinov2_vitl14": "vitl14"}
-# The built-in encoders by name -> their `PatchProjConfig.input_norm`.
-PATCHPROJ_ENCODERS = {"patchproj": "imagenet", "patchproj_std": "per_image", "patchproj_lcn": "per_patch"}
+# The built-in encoders by name -> their `PatchProjConfig` fields (the image size aside).
+PATCHPROJ_ENCODERS = {"patchproj": {"input_norm": "imagenet"}, "patchproj_std": {"input_norm": "per_image"},
+                      "patchproj_lcn": {"input_norm": "per_patch"},
+                      "patchproj_smooth": {"input_norm": "per_image", "filter_sigma": 1.5}}
+INPUT_NORMS = ("imagenet", "per_image", "per_patch")
 ENCODER_NAMES = (*DINOV2_ENCODERS, *PATCHPROJ_ENCODERS)
 
 
@@ -66,11 +75,31 @@ class PatchProjConfig:
     the mean and std of its own pixels and channels (floor 0.01 of the full scale, ours), so
     neither does a change of brightness or contrast uniform over a patch; part of the weights
     hash."""
+    filter_sigma: float = 0.0
+    """std (pixels) of the Gaussian that blurs each projection filter within its patch before
+    it is rescaled to its former norm (ours; 0: white filters, as drawn). Part of the weights
+    hash through the projection."""
 
     def __post_init__(self):
-        if self.input_norm not in PATCHPROJ_ENCODERS.values():
-            raise ValueError("PatchProjConfig.input_norm: expected 'imagenet', 'per_image' or 'per_patch', "
+        if self.input_norm not in INPUT_NORMS:
+            raise ValueError(f"PatchProjConfig.input_norm: expected one of {', '.join(map(repr, INPUT_NORMS))}, "
                              f"got {self.input_norm!r}")
+        if not self.name:
+            raise ValueError(f"PatchProjConfig: no built-in encoder has input_norm {self.input_norm!r} with "
+                             f"filter_sigma {self.filter_sigma!r} (PATCHPROJ_ENCODERS lists them)")
+
+    @property
+    def name(self) -> str | None:
+        """The built-in encoder's name (`PATCHPROJ_ENCODERS`), None if none matches."""
+        return next((n for n, kw in PATCHPROJ_ENCODERS.items()
+                     if kw["input_norm"] == self.input_norm and kw.get("filter_sigma", 0.0) == self.filter_sigma),
+                    None)
+
+
+def patchproj_config(name: str, image_size: int = 224) -> PatchProjConfig:
+    """The configuration of the built-in encoder `name` (a key of `PATCHPROJ_ENCODERS`) for
+    `image_size` pixel inputs."""
+    return PatchProjConfig(image_size=image_size, **PATCHPROJ_ENCODERS[name])
 
 
 def sincos_2d(grid: int, dim: int) -> np.ndarray:
@@ -91,9 +120,23 @@ def sincos_2d(grid: int, dim: int) -> np.ndarray:
 def _patchproj_arrays(config: PatchProjConfig) -> tuple[np.ndarray, np.ndarray]:
     p = config.patch_size
     rng = np.random.default_rng(config.seed)
-    proj = (rng.standard_normal((p * p * 3, config.dim)) / np.sqrt(p * p * 3)).astype(np.float32)
+    proj = rng.standard_normal((p * p * 3, config.dim)) / np.sqrt(p * p * 3)
+    if config.filter_sigma > 0:
+        proj = _smooth_filters(proj, p, config.filter_sigma)
+    proj = proj.astype(np.float32)
     pos = sincos_2d(config.image_size // p, config.dim)
     return proj, pos
+
+
+def _smooth_filters(proj: np.ndarray, p: int, sigma: float) -> np.ndarray:
+    """Each column of `proj` (P*P*3, D), a (P, P, 3) filter in the patches' row-major layout,
+    blurred by a Gaussian of `sigma` pixels along rows and columns (weights renormalised at
+    the patch's borders: a blurred constant stays constant), then rescaled to its former norm."""
+    i = np.arange(p, dtype=np.float64)
+    k = np.exp(-0.5 * ((i[:, None] - i[None]) / sigma) ** 2)
+    k /= k.sum(1, keepdims=True)
+    f = np.einsum("ai,bj,ijcd->abcd", k, k, proj.reshape(p, p, 3, -1)).reshape(proj.shape)
+    return f * (np.linalg.norm(proj, axis=0) / np.linalg.norm(f, axis=0))
 
 
 @functools.partial(jax.jit, static_argnames=("patch_size", "input_norm"))
@@ -128,9 +171,9 @@ class PatchProjEncoder:
 
     @property
     def name(self) -> str:
-        """'patchproj' (ImageNet's input normalisation), 'patchproj_std' (per image) or
-        'patchproj_lcn' (per patch)."""
-        return next(n for n, norm in PATCHPROJ_ENCODERS.items() if norm == self.config.input_norm)
+        """'patchproj' (ImageNet's input normalisation), 'patchproj_std' (per image),
+        'patchproj_lcn' (per patch) or 'patchproj_smooth' (per image, smooth filters)."""
+        return self.config.name
 
     @property
     def image_size(self) -> int:
@@ -172,5 +215,5 @@ def load(name: str, weights: str | None = None, *, pos_interp: str = "auto"):
             raise InputError(f"--weights: encoder {name} has no weights (got {weights})")
         if pos_interp not in ("auto", "none"):
             raise InputError(f"--pos-interp: encoder {name} has no positional grid to resize (got {pos_interp})")
-        return PatchProjEncoder(PatchProjConfig(input_norm=PATCHPROJ_ENCODERS[name]))
+        return PatchProjEncoder(patchproj_config(name))
     raise InputError(f"--encoder: unknown encoder {name!r}; available: {', '.join(ENCODER_NAMES)}")

@@ -96,8 +96,7 @@ def _make_encoder(name: str, weights: str | None, size: int, out_shape: tuple[in
     if name in encoders.PATCHPROJ_ENCODERS:
         if weights is not None:
             raise InputError(f"--weights: encoder {name} has no weights (got {weights})")
-        enc = encoders.PatchProjEncoder(encoders.PatchProjConfig(image_size=size,
-                                                                 input_norm=encoders.PATCHPROJ_ENCODERS[name]))
+        enc = encoders.PatchProjEncoder(encoders.patchproj_config(name, size))
     else:
         enc = encoders.load(name, weights, pos_interp=pos_interp)
     if enc.image_size != size or tuple(enc.out_shape) != tuple(out_shape):
