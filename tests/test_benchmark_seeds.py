@@ -2,7 +2,8 @@
 
 - policy training: S = 2 seeds in one vmap, each on its own rewards, equals two S = 1 runs;
 - evaluation: every seed x every trial in one program equals each seed's own closed loop;
-- the oracle reward: the frame's preference target of the nearest grid cell (hand values);
+- the oracle reward: the frame's preference target of the nearest grid cell (hand values); in
+  the loop, centred on the expert's command in the current state, whatever the robot's twist;
 - behaviour cloning: its loss against a NumPy Gaussian log-likelihood, and it fits the data.
 """
 
@@ -133,6 +134,39 @@ def test_oracle_scores_are_the_nearest_cells_targets():
                             jnp.asarray(answers[1, 4]), v_res=grid.v_res, w_res=grid.w_res)
     np.testing.assert_allclose(oracle_scores(acts, targets, np.array([1]), acts[1][None], grid)[0], np.asarray(ref),
                                rtol=1e-6)
+
+
+def test_live_oracle_reward_is_centred_on_the_experts_command_not_the_robots_twist():
+    """HALO + DWA's oracle (`oracle_dwa`) scores candidates with the targets of the expert's own
+    command, as the training targets are centred on the expert's twist: the robot's current
+    twist (standing, or turning hard at full speed) does not move them."""
+    from halo_jax.benchmark.oracle import oracle_reward_fn
+    from halo_jax.preferences import preference_scores
+    from halo_jax.robots import RobotConfig
+    from halo_jax.sim.expert import expert_init, make_expert_policy
+    from halo_jax.sim.families import make_world
+    from halo_jax.sim.loop import Observation, goal_in_robot_frame
+    from halo_jax.sim.oracle import frame_answers
+
+    robot, grid = RobotConfig.jackal(), ActionGridConfig()
+    world = make_world("sidewalk", 0)
+    carry = expert_init(world, robot)
+    pose = world.start
+
+    def obs(v, w):
+        return Observation(image=None, scan=jnp.zeros((1,), jnp.float32), pose=pose,
+                           velocity=jnp.asarray([v, w], jnp.float32), goal=goal_in_robot_frame(pose, world.goal),
+                           privileged=world)
+
+    command, _ = make_expert_policy(robot, dt=0.2)(obs(0.0, 0.0), carry)
+    cells = grid.actions(command)  # the 25 cells around the expert's command
+    reward = jax.jit(oracle_reward_fn(robot, grid, dt=0.2))
+    standing, turning = (np.asarray(reward((obs(v, w), carry), cells)) for v, w in ((0.0, 0.0), (robot.v_max, robot.w_max)))
+    np.testing.assert_array_equal(standing, turning)
+    answers, _, _ = frame_answers(world, pose, command, world.ped_pos, world.ped_vel, robot)
+    assert not bool(answers[4])  # the start is no danger: the reference is the command itself
+    np.testing.assert_allclose(standing, preference_scores(cells, command, answers[:4], answers[4], v_res=grid.v_res,
+                                                           w_res=grid.w_res), rtol=1e-6)
 
 
 def test_bc_loss_is_the_gaussian_nll_and_bc_fits_a_constant_action():

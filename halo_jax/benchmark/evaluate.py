@@ -54,7 +54,7 @@ from halo_jax.robots import RobotConfig
 
 __all__ = ["trial_worlds", "evaluation_worlds", "robot_cameras", "simplified_paths", "sim_config", "make_policy",
            "run_method", "trial_record", "trial_metrics", "learned_policy_factory", "halo_dwa_factory",
-           "oracle_dwa_policy", "run_seeds", "seed_records", "summarise", "polar_goal", "EvalResult"]
+           "oracle_dwa_policy", "oracle_dwa_carries", "run_seeds", "seed_records", "summarise", "polar_goal", "EvalResult"]
 
 
 def _robots(robot) -> tuple[RobotConfig, ...]:
@@ -249,20 +249,29 @@ def halo_dwa_factory(model_config, camera, *, robot: RobotConfig, dwa_config, en
     return factory
 
 
-def oracle_dwa_policy(*, robot: RobotConfig, dwa_config, grid=None) -> Callable:
+def oracle_dwa_policy(*, robot: RobotConfig, dwa_config, grid=None, dt: float = 0.2) -> Callable:
     """HALO + DWA scored by the oracle from the privileged world (diagnostic; see
-    `halo_jax.benchmark.oracle.oracle_reward_fn`). Reads no camera."""
+    `halo_jax.benchmark.oracle.oracle_reward_fn`). Reads no camera. Its carry is the expert's
+    plan of the trial's world (`oracle_dwa_carries`), which the oracle's reference reads."""
     from halo_jax.benchmark.oracle import oracle_reward_fn
     from halo_jax.nn.reward_model import ActionGridConfig
     from halo_jax.planning.dwa import make_halo_dwa
 
-    step = make_halo_dwa(dwa_config, robot, oracle_reward_fn(robot, grid or ActionGridConfig()))
+    step = make_halo_dwa(dwa_config, robot, oracle_reward_fn(robot, grid or ActionGridConfig(), dt=dt))
 
     def oracle_dwa(obs, carry):
-        action, _ = step(_planner_state(obs), obs, obs.goal)
+        action, _ = step(_planner_state(obs), (obs, carry), obs.goal)
         return action, carry
 
     return oracle_dwa
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def oracle_dwa_carries(worlds, robot: RobotConfig):
+    """The `oracle_dwa_policy` carries of stacked worlds: the expert's plan of each."""
+    from halo_jax.sim.expert import expert_init
+
+    return jax.vmap(lambda w: expert_init(w, robot))(worlds)
 
 
 @functools.lru_cache(maxsize=16)

@@ -11,11 +11,15 @@ Two uses:
 
 * relabelling (`oracle_frame_targets` + `oracle_scores`): the offline transitions' rewards with
   the oracle's targets in place of the learned reward model (the `oracle_*` rungs of the ladder);
-* at test time (`oracle_reward_fn`, the `oracle_dwa` rung): the oracle answers the five questions
-  from the PRIVILEGED simulator state (`halo_jax.sim.oracle.frame_answers` for the robot's current
-  twist) and HALO + DWA scores its candidates with those targets. It reads ground truth; it is a
-  diagnostic, never one of the paper's methods. The training annotation's hold filter (an answer
-  must hold `min_hold_frames` frames) is not applied in the loop: each step answers afresh.
+* at test time (`oracle_reward_fn`, the `oracle_dwa` rung): the targets a reward model that fitted
+  its training targets exactly would give in the current state, from the PRIVILEGED simulator
+  state. In training every frame's targets are centred on the twist the expert drove there
+  (the recorded twist of an expert drive); so here the reference is the expert's own command in
+  the current state (`halo_jax.sim.expert`'s policy on its plan of the trial's world), the oracle
+  answers the five questions for it (`halo_jax.sim.oracle.frame_answers`) and HALO + DWA scores
+  its candidates with those targets. It reads ground truth; it is a diagnostic, never one of the
+  paper's methods. The training annotation's hold filter (an answer must hold
+  `min_hold_frames` frames) is not applied in the loop: each step answers afresh.
 """
 
 from __future__ import annotations
@@ -70,26 +74,33 @@ def oracle_scores(frame_actions, frame_targets, frames, actions, grid: ActionGri
     return np.take_along_axis(np.asarray(frame_targets)[frames], idx, axis=-1).astype(np.float32)
 
 
-def oracle_reward_fn(robot, grid: ActionGridConfig = ActionGridConfig(), oracle_config=None):
-    """`reward_fn(obs, candidates (A, 2)) -> (A,)` for HALO + DWA from the privileged world.
+def oracle_reward_fn(robot, grid: ActionGridConfig = ActionGridConfig(), oracle_config=None, *, dt: float = 0.2):
+    """`reward_fn((obs, expert_carry), candidates (A, 2)) -> (A,)` for HALO + DWA from the privileged world.
 
-    The oracle answers for the robot's current twist in the current world (pedestrians where
-    they are now); the reference is that twist, or in danger the corrective action; each
-    candidate gets the target of its nearest cell of the reference's grid. Jittable.
+    The reference is the expert's command in the current state (`make_expert_policy(robot,
+    dt=dt)` on `expert_carry`, its plan of the trial's world: `expert_init`), as the training
+    targets are centred on the expert's twist; the oracle answers for that command in the
+    current world (pedestrians where they are now); in danger the reference is the corrective
+    action; each candidate gets the target of its nearest cell of the reference's grid.
+    Jittable.
     """
     import jax.numpy as jnp
 
     from halo_jax.preferences import preference_scores
+    from halo_jax.sim.expert import make_expert_policy
     from halo_jax.sim.oracle import OracleConfig, frame_answers
 
     oc = oracle_config or OracleConfig()
+    expert = make_expert_policy(robot, dt=dt)
 
-    def reward_fn(obs, candidates):
+    def reward_fn(observation, candidates):
+        obs, expert_carry = observation
         world = obs.privileged
-        twist = obs.velocity.astype(jnp.float32)
-        answers, corrective, _ = frame_answers(world, obs.pose, twist, world.ped_pos, world.ped_vel, robot, oc)
+        command, _ = expert(obs, expert_carry)
+        command = command.astype(jnp.float32)
+        answers, corrective, _ = frame_answers(world, obs.pose, command, world.ped_pos, world.ped_vel, robot, oc)
         ok = answers[4] & jnp.all(jnp.isfinite(corrective))
-        reference = jnp.where(ok, jnp.nan_to_num(corrective), twist)
+        reference = jnp.where(ok, jnp.nan_to_num(corrective), command)
         cells = grid.actions(reference)
         targets = preference_scores(cells, reference, answers[:4], answers[4], v_res=grid.v_res, w_res=grid.w_res)
         return targets[nearest_cell(cells, candidates, grid)]

@@ -647,8 +647,8 @@ def _evaluate_on(ctx: BenchmarkContext, robot_name: str, worlds, encoder, key, m
                 pol, _ = E.make_policy(m, robot=robot, dwa_config=p.dwa, dt=ev.dt)
                 runs[m] = [E.run_method(pol, worlds, np.zeros((n,), np.float32), key, lidar_cfg)]
             elif m == "oracle_dwa":  # the oracle is deterministic: one "seed"
-                pol = E.oracle_dwa_policy(robot=robot, dwa_config=p.dwa, grid=p.reward.data.grid)
-                runs[m] = [E.run_method(pol, worlds, np.zeros((n,), np.float32), key, lidar_cfg)]
+                pol = E.oracle_dwa_policy(robot=robot, dwa_config=p.dwa, grid=p.reward.data.grid, dt=ev.dt)
+                runs[m] = [E.run_method(pol, worlds, E.oracle_dwa_carries(worlds, robot), key, lidar_cfg)]
             elif m == "halo_dwa":
                 params = _stacked_params([ctx.path("bundles", f"reward_seed{s}.msgpack") for s in seeds],
                                          read_reward_bundle)
