@@ -611,3 +611,36 @@ def test_halo_dwa_influence_drives_the_runs_trials_and_counts_its_steps(tiny_run
     # --lambda-halo reweights the reward in the planner it drives (compiled only when driven).
     assert ctx["preset"].dwa.lambda_halo == get_preset("tiny").dwa.lambda_halo
     assert mod.load_run(out, lambda_halo=0.5)["preset"].dwa.lambda_halo == 0.5
+
+
+def test_lowlight_ablation_drives_the_runs_lowlight_trials_and_varies_only_its_world(tiny_run):
+    """experiments/lowlight_ablation.py on the tiny run: its first variant is the run's own closed
+    loop (the same successes as trials.npz), each variant replaces only what it names, and bad
+    input is one line, exit 2."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "lowlight_ablation.py"
+    spec = importlib.util.spec_from_file_location("lowlight_ablation", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out, _, _ = tiny_run
+    ctx = mod.load_run(out, methods=("bc",))
+    tiny = get_preset("tiny").eval
+    i = list(tiny.scenarios).index("eval_lowlight")
+    assert ctx["slice"] == slice(i * tiny.trials, (i + 1) * tiny.trials)
+    assert float(np.asarray(ctx["worlds"].light)[0]) == pytest.approx(0.3)  # the low-light trials
+    got = mod.ablate(ctx, variants=("as_run", "day_sky"))
+    assert got["variants"]["as_run"]["bc"]["success_pct"] == got["success_pct_in_the_run"]["bc"]
+    for row in got["variants"].values():
+        assert 0.0 <= row["bc"]["success_pct"] <= min(row["bc"]["reached_pct"], 100.0 - row["bc"]["collided_pct"])
+    w = ctx["worlds"]
+    day = mod.variant_worlds(w, sky=mod.DAY_SKY)
+    np.testing.assert_allclose(np.asarray(day.sky_rgb)[0], np.asarray(mod.DAY_SKY) / 255.0, rtol=1e-6)
+    assert np.array_equal(np.asarray(day.light), np.asarray(w.light))
+    assert np.array_equal(np.asarray(day.noise), np.asarray(w.noise))
+    lit = mod.variant_worlds(w, light=1.0, noise=0.0)
+    assert np.all(np.asarray(lit.light) == 1.0) and np.all(np.asarray(lit.noise) == 0.0)
+    assert np.array_equal(np.asarray(lit.sky_rgb), np.asarray(w.sky_rgb))
+    assert mod.main(["--run", str(out), "--methods", "privileged_iql"]) == 2
+    assert mod.main(["--run", str(out), "--robot", "spot"]) == 2

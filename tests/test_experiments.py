@@ -97,3 +97,16 @@ def test_encoder_noise_on_the_tiny_preset():
     assert r["mean_pixel"]["eval_lowlight"]["degraded"] < 0.5 * r["mean_pixel"]["eval_lowlight"]["clean"]
     assert (r["patchproj_std"]["eval_lowlight"]["degraded_vs_clean"]
             < r["patchproj_smooth"]["eval_lowlight"]["degraded_vs_clean"] < 1.0)
+
+
+def test_lowlight_ablation_without_a_finished_run_is_one_line_exit_2(tmp_path):
+    """(Its drive: test_benchmark_pipeline's test on the tiny run.)"""
+    script = str(ROOT / "experiments" / "lowlight_ablation.py")
+    for args, needle in ((["--run", tmp_path / "none"], "manifest.json: missing"),
+                         (["--run", tmp_path, "--methods", ","], "--methods"),
+                         (["--run", tmp_path, "--nope"], "--nope")):
+        p = subprocess.run([sys.executable, script, *map(str, args)], capture_output=True, text=True, timeout=120)
+        lines = p.stderr.strip().splitlines()
+        assert p.returncode == 2 and len(lines) == 1 and needle in lines[0], (args, p.stderr)
+        assert "Traceback" not in p.stderr
+
