@@ -11,16 +11,15 @@ omega(t) = 0.4 sin(0.9 t) + 0.1 rad/s, a 1 s camera gap (two segments) and a sca
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 from halo_jax.data.bagwrite import write_scand_like_bag
-from halo_jax.errors import InputError
+from halo_jax.errors import InputError, OneLineParser
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = OneLineParser(description=__doc__.splitlines()[0])
     p.add_argument("out", type=Path, help="output folder (created)")
     p.add_argument("--seconds", type=float, default=6.0, help="drive length, s (default 6)")
     p.add_argument("--clouds", action="store_true", help="also write /velodyne_points (PointCloud2)")

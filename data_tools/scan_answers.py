@@ -18,11 +18,12 @@ without one stay unanswered) and answers with a fixed rule (all thresholds ours)
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 import numpy as np
+
+from halo_jax.errors import OneLineParser
 
 
 def scan_answers(ranges: np.ndarray, angles: np.ndarray, v: np.ndarray, *, clearance: float = 1.0,
@@ -68,7 +69,7 @@ def _episodes(paths) -> list[Path]:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = OneLineParser(description=__doc__.splitlines()[0])
     p.add_argument("episodes", nargs="+", metavar="EPISODE_OR_DIR")
     p.add_argument("--out", required=True, type=Path, help="folder for the <episode>.csv files (created)")
     p.add_argument("--clearance", type=float, default=1.0, help="m free to a side to allow a turn (ours)")

@@ -18,7 +18,6 @@ of interleaved figures is meaningful; the load average is printed with it.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
@@ -26,6 +25,8 @@ import sys
 import time
 
 import numpy as np
+
+from halo_jax.errors import OneLineParser
 
 
 def _hf_model(seed: int = 1):
@@ -58,7 +59,7 @@ def _variants(config):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = OneLineParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=6)
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--batch", type=int, default=8)

@@ -12,7 +12,6 @@ success, normalised length and Frechet per scenario) and prints the table.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import shutil
@@ -22,9 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
+from halo_jax.errors import OneLineParser
+
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = OneLineParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", default="results/demo", help="finished `halo-jax benchmark` run directory")
     ap.add_argument("--preset", default="demo", help="the preset that run used")
     ap.add_argument("--out", default="results/grid_aug")

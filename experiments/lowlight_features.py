@@ -15,16 +15,17 @@ policy on these features. Bad input (no run directory) is one stderr line and ex
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from halo_jax.errors import OneLineParser
+
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = OneLineParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", required=True)
     ap.add_argument("--preset", default="demo")
     ap.add_argument("--every", type=int, default=5)

@@ -16,7 +16,6 @@ without features, an unknown preset) is one stderr line and exit code 2.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import json
@@ -26,9 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
+from halo_jax.errors import OneLineParser
+
 
 def parse(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = OneLineParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", required=True, help="benchmark run directory (episodes/ with features)")
     ap.add_argument("--preset", default="demo")
     ap.add_argument("--algo", default="iql", choices=("iql", "td3bc"))

@@ -24,6 +24,8 @@ import sys
 import time
 from pathlib import Path
 
+from halo_jax.errors import OneLineParser
+
 
 def _dataset(run: Path, preset: str, overrides: dict, privileged: bool = False):
     from halo_jax.benchmark.pipeline import LEARNED_SOURCE, PRIVILEGED_SOURCE
@@ -98,7 +100,7 @@ def train_cmd(args) -> dict:
 def main(argv=None) -> int:
     from halo_jax.errors import InputError
 
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
     for name in ("ceilings", "train"):
         s = sub.add_parser(name)

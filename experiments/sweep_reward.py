@@ -9,7 +9,7 @@ import argparse
 import sys
 
 from halo_jax.commands.train_reward import add_train_arguments, train_config_from_args
-from halo_jax.errors import InputError
+from halo_jax.errors import InputError, OneLineParser
 
 
 def _floats(text):
@@ -17,7 +17,7 @@ def _floats(text):
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_train_arguments(p)
     p.add_argument("--lrs", default="2e-4", help="comma-separated learning rates")
     p.add_argument("--lambda1s", default="2.0", help="comma-separated lambda_1 (diversity) weights")

@@ -10,11 +10,11 @@ import argparse
 import sys
 
 from halo_jax.commands.train_reward import add_init_argument, add_train_arguments, run
-from halo_jax.errors import InputError
+from halo_jax.errors import InputError, OneLineParser
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_train_arguments(p)
     add_init_argument(p)
     p.add_argument("--resume", action="store_true",

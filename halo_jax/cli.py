@@ -2,7 +2,8 @@
 
 Each subcommand lives in its own module under `halo_jax.commands` and exposes
 `register(subparsers)`; registration is cheap (no JAX import) so `--help` is fast. Bad input
-raises `halo_jax.errors.InputError`, printed here as one line with exit code 2.
+raises `halo_jax.errors.InputError`, printed here as one line with exit code 2; so is a usage
+error (`halo_jax.errors.OneLineParser`: no usage block, a pointer to `--help`).
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ import argparse
 import importlib
 import sys
 
-from halo_jax.errors import InputError
+from halo_jax.errors import InputError, OneLineParser
 
 # One line per subcommand module; the order is the order in `--help`.
 COMMAND_MODULES = [
@@ -33,7 +34,7 @@ COMMAND_MODULES = [
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="halo-jax",
         description="HALO in JAX: learn a navigation reward from yes/no answers, then use it.",
     )

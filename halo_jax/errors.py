@@ -13,9 +13,9 @@ class InputError(ValueError):
 
 
 class OneLineParser(argparse.ArgumentParser):
-    """`argparse.ArgumentParser` whose usage errors are one stderr line, `prog: message`, and exit
-    code 2 (no usage block)."""
+    """`argparse.ArgumentParser` whose usage errors are one stderr line, `prog: error: message
+    (see prog --help)`, and exit code 2 (no usage block). Its subparsers are of the same class."""
 
     def error(self, message):
-        print(f"{self.prog}: {message}", file=sys.stderr)
+        print(f"{self.prog}: error: {message} (see {self.prog} --help)", file=sys.stderr)
         sys.exit(2)

@@ -1,4 +1,5 @@
 import json
+import re
 
 import numpy as np
 import pytest
@@ -31,6 +32,19 @@ def test_bench_unknown_workload_is_exit_2(capsys):
     assert main(["bench", "no-such-workload"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "no-such-workload" in err
+
+
+@pytest.mark.parametrize("argv,needle", [
+    ([], "required: COMMAND"),
+    (["no-such-command"], "invalid choice: 'no-such-command'"),
+    (["features", "--batch", "x", "ep"], "argument --batch: invalid int value: 'x'"),
+    (["presets", "paper", "--no-such-flag"], "unrecognized arguments: --no-such-flag"),
+    (["features", "ep", "--pos-interp", "sideways"], "argument --pos-interp: invalid choice"),
+])
+def test_usage_errors_are_one_line_exit_2(bad_input, argv, needle):
+    """argparse's own errors: one line naming the argument and pointing at --help, no usage block."""
+    line = bad_input.check(argv, match=re.escape(needle))
+    assert line.startswith("halo-jax") and line.endswith("--help)")
 
 
 def test_grid_table_and_bad_answers(capsys):

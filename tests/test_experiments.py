@@ -1,8 +1,10 @@
-"""The input checks of the scripts under experiments/ (their full runs are documented in docs/)."""
+"""The input checks of the scripts under experiments/ and data_tools/ (their full runs are documented in docs/)."""
 
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -110,3 +112,21 @@ def test_lowlight_ablation_without_a_finished_run_is_one_line_exit_2(tmp_path):
         assert p.returncode == 2 and len(lines) == 1 and needle in lines[0], (args, p.stderr)
         assert "Traceback" not in p.stderr
 
+
+SCRIPTS = sorted(p for d in ("experiments", "data_tools") for p in (ROOT / d).glob("*.py")
+                 if "def main(argv" in p.read_text())
+
+
+@pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_every_scripts_usage_error_is_one_line_exit_2(script, capsys):
+    """An unknown flag: one stderr line pointing at --help, exit 2, no usage block (in process:
+    the scripts' `main(argv)`)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"script_{script.stem}", script)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    with pytest.raises(SystemExit) as exc:
+        mod.main(["--no-such-flag"])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert exc.value.code == 2 and len(lines) == 1 and lines[0].endswith("--help)"), lines
