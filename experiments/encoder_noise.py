@@ -19,24 +19,13 @@ one stderr line and exit code 2.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
 
 import numpy as np
 
-from halo_jax.errors import InputError, OneLineParser
-
-
-def _count(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {n}")
-    return n
+from halo_jax.errors import InputError, OneLineParser, count
 
 
 def frames(preset, layouts: int, poses: int):
@@ -84,8 +73,8 @@ def main(argv=None) -> int:
     ap = OneLineParser(prog="encoder_noise.py", description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="demo")
     ap.add_argument("--encoders", default="patchproj_std,patchproj_smooth")
-    ap.add_argument("--layouts", type=_count, default=5)
-    ap.add_argument("--poses", type=_count, default=3)
+    ap.add_argument("--layouts", type=count, default=5)
+    ap.add_argument("--poses", type=count, default=3)
     a = ap.parse_args(argv)
     from halo_jax.benchmark.presets import get_preset
     from halo_jax.nn.encoders import PATCHPROJ_ENCODERS, PatchProjEncoder, patchproj_config

@@ -81,18 +81,13 @@ def counting_factory(model_config, camera, *, robot, dwa_config, encoder):
 def load_run(run, robot_name=None, lambda_halo=None):
     """What the drive needs from a finished run: -> dict (preset, robot, worlds, seeds, stacked reward
     parameters, the jitted seeds x trials closed loop, ...); InputError names what is wrong."""
+    from halo_jax.benchmark.report import read_finished_run
+
     run = Path(run)
-    manifest_path, results_path = run / "manifest.json", run / "eval" / "results.json"
-    for path in (manifest_path, results_path, run / "eval" / "worlds.npz"):
-        if not path.is_file():
-            raise InputError(f"{path}: missing (give a finished benchmark run directory with --run)")
-    try:
-        manifest = json.loads(manifest_path.read_text())
-        results = json.loads(results_path.read_text())
-        name, config = manifest["preset"], manifest["config"]
-        robots, robot_seeds = list(results["robots"]), results["robot_seeds"]
-    except (ValueError, KeyError, TypeError) as err:
-        raise InputError(f"{manifest_path}: not a benchmark run's manifest and results ({err})") from None
+    manifest, results = read_finished_run(run)
+    manifest_path = run / "manifest.json"
+    name, config = manifest["preset"], manifest["config"]
+    robots, robot_seeds = list(results["robots"]), results["robot_seeds"]
     robot_name = robot_name or robots[0]
     if robot_name not in robots:
         raise InputError(f"--robot: the run drove {', '.join(robots)}, not {robot_name!r}")

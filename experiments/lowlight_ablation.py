@@ -60,19 +60,13 @@ def variant_worlds(worlds, light=None, noise=None, sky=None):
 
 def load_run(run, robot_name=None, methods=("bc", "her_iql", "halo_iql")) -> dict:
     """The run's low-light trials, keys and the methods' stacked bundles; InputError names what is wrong."""
+    from halo_jax.benchmark.report import read_finished_run
+
     run = Path(run)
+    manifest, results = read_finished_run(run)
+    scenarios, trials = list(results["scenarios"]), int(results["trials"])
+    robots, robot_seeds = list(results["robots"]), results["robot_seeds"]
     manifest_path, results_path = run / "manifest.json", run / "eval" / "results.json"
-    for path in (manifest_path, results_path, run / "eval" / "worlds.npz"):
-        if not path.is_file():
-            raise InputError(f"{path}: missing (give a finished benchmark run directory with --run)")
-    try:
-        manifest = json.loads(manifest_path.read_text())
-        results = json.loads(results_path.read_text())
-        scenarios, trials = list(results["scenarios"]), int(results["trials"])
-        robots, robot_seeds = list(results["robots"]), results["robot_seeds"]
-        ev_config = manifest["config"]["eval"]
-    except (ValueError, KeyError, TypeError) as err:
-        raise InputError(f"{manifest_path}: not a benchmark run's manifest and results ({err})") from None
     robot_name = robot_name or robots[0]
     if robot_name not in robots:
         raise InputError(f"--robot: the run drove {', '.join(robots)}, not {robot_name!r}")
@@ -99,7 +93,7 @@ def load_run(run, robot_name=None, methods=("bc", "her_iql", "halo_iql")) -> dic
     from halo_jax.sim.world import load_world
 
     p = dataclasses.replace(get_preset(manifest["preset"]), encoder=manifest["config"].get("encoder"))
-    if json.loads(json.dumps(p.to_dict()["eval"])) != ev_config:
+    if json.loads(json.dumps(p.to_dict()["eval"])) != manifest["config"]["eval"]:
         raise InputError(f"{manifest_path}: config.eval: the run's differs from the {p.name} preset's")
     robot = RobotConfig.preset(robot_name)
     rb = read_reward_bundle(run / "bundles" / "reward.msgpack")

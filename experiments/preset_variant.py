@@ -13,23 +13,12 @@ the preset's configs refuse, an `--out` that is a file) is one stderr line and e
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
 from pathlib import Path
 
-from halo_jax.errors import OneLineParser
-
-
-def _count(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a count >= 1, got {n}")
-    return n
+from halo_jax.errors import OneLineParser, count
 
 
 def _variant(p, a):
@@ -66,10 +55,10 @@ def main(argv=None) -> int:
     ap = OneLineParser(prog="preset_variant.py", description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="demo")
     ap.add_argument("--out", required=True)
-    ap.add_argument("--expert-drives", type=_count, default=None, help="DriveConfig.expert_drives")
-    ap.add_argument("--danger-drives", type=_count, default=None, help="DriveConfig.danger_drives")
-    ap.add_argument("--policy-steps", type=_count, default=None, help="the IQL and TD3-BC runs' updates")
-    ap.add_argument("--reward-epochs", type=_count, default=None, help="RewardTrainConfig.epochs")
+    ap.add_argument("--expert-drives", type=count, default=None, help="DriveConfig.expert_drives")
+    ap.add_argument("--danger-drives", type=count, default=None, help="DriveConfig.danger_drives")
+    ap.add_argument("--policy-steps", type=count, default=None, help="the IQL and TD3-BC runs' updates")
+    ap.add_argument("--reward-epochs", type=count, default=None, help="RewardTrainConfig.epochs")
     ap.add_argument("--encoder", default=None, help="a built-in patchproj encoder (halo_jax.nn.encoders), for "
                     "the features, the reward model's and the policies' configs alike")
     ap.add_argument("--no-progress", action="store_true")

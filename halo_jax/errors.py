@@ -1,5 +1,6 @@
 """Bad input as one line and exit code 2: the exception type the CLI turns into that, and an
-argparse parser whose usage errors do the same (the experiment scripts')."""
+argparse parser whose usage errors do the same (the CLI's and the scripts'), with the scripts'
+argument type for counts."""
 
 import argparse
 import sys
@@ -19,3 +20,14 @@ class OneLineParser(argparse.ArgumentParser):
     def error(self, message):
         print(f"{self.prog}: error: {message} (see {self.prog} --help)", file=sys.stderr)
         sys.exit(2)
+
+
+def count(text: str) -> int:
+    """argparse `type=` for a count: a whole number >= 1 (the scripts' trial, layout and drive counts)."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {n}")
+    return n

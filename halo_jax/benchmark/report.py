@@ -30,7 +30,7 @@ import numpy as np
 
 from halo_jax.io import atomic_write_bytes
 
-__all__ = ["write_report", "load_table", "load_tables", "summary_text"]
+__all__ = ["write_report", "load_table", "load_tables", "summary_text", "read_finished_run"]
 
 _LABELS = {"dwa": "DWA (LiDAR)", "vanp": "VANP", "her_td3bc": "HER + TD3-BC", "her_iql": "HER + IQL",
            "halo_td3bc": "HALO + TD3-BC", "halo_iql": "HALO + IQL", "halo_dwa": "HALO + DWA", "bc": "BC (diag.)",
@@ -40,6 +40,29 @@ _LABELS = {"dwa": "DWA (LiDAR)", "vanp": "VANP", "her_td3bc": "HER + TD3-BC", "h
 POLICY_DIRS = ("halo_iql", "halo_td3bc", "her_iql", "her_td3bc", "bc", "oracle_iql", "oracle_td3bc", "privileged_iql")
 # The reward models' directories: the learned one's (`reward/`) and the privileged features' rung's.
 REWARD_DIRS = ("reward", "reward_privileged")
+
+
+def read_finished_run(run) -> tuple[dict, dict]:
+    """(manifest.json, eval/results.json) of a finished benchmark run directory, for the scripts
+    that drive its bundles again; InputError names the file that is missing, unreadable or lacks
+    the fields they read (the preset and its configuration; the scenarios, trials, robots and
+    each robot's seeds)."""
+    from halo_jax.errors import InputError
+
+    run = Path(run)
+    manifest_path, results_path = run / "manifest.json", run / "eval" / "results.json"
+    for path in (manifest_path, results_path, run / "eval" / "worlds.npz"):
+        if not path.is_file():
+            raise InputError(f"{path}: missing (give a finished benchmark run directory with --run)")
+    try:
+        manifest, results = json.loads(manifest_path.read_text()), json.loads(results_path.read_text())
+        fields = (manifest["preset"], manifest["config"]["eval"], results["scenarios"], int(results["trials"]),
+                  results["robots"], results["robot_seeds"])
+        if not all(isinstance(x, t) for x, t in zip(fields, (str, dict, list, int, list, dict))):
+            raise TypeError("a field of the wrong type")
+    except (ValueError, KeyError, TypeError) as err:
+        raise InputError(f"{manifest_path}: not a benchmark run's manifest and results ({err})") from None
+    return manifest, results
 
 
 def _cells(table: dict) -> dict:
