@@ -13,6 +13,9 @@ def _reference(images, cfg):
     x = images.astype(np.float64) / 255.0
     if cfg.input_norm == "per_image":
         x = (x - x.mean((1, 2), keepdims=True)) / (x.std((1, 2, 3), keepdims=True) + 1e-3)
+    if cfg.input_norm == "lower_half":
+        low = x[:, x.shape[1] // 2:]
+        x = (x - low.mean((1, 2), keepdims=True)) / (low.std((1, 2, 3), keepdims=True) + 1e-3)
     b, s, p = x.shape[0], cfg.image_size, cfg.patch_size
     x = x.reshape(b, s // p, p, s // p, p, 3).transpose(0, 1, 3, 2, 4, 5).reshape(b, -1, p * p * 3)
     if cfg.input_norm == "per_patch":
@@ -115,6 +118,26 @@ def test_smooth_filters_match_explicit_sums_and_resist_pixel_noise():
         return float(np.mean((a * b).sum(-1) / np.linalg.norm(a, axis=-1) / np.linalg.norm(b, axis=-1)))
 
     assert cos(white) < 0.9 < cos(enc)
+
+
+def test_lower_half_matches_numpy_and_ignores_exposure_and_the_sky():
+    cfg = patchproj_config("patchproj_ground", 28)
+    enc = PatchProjEncoder(cfg)
+    assert enc.name == "patchproj_ground"
+    rng = np.random.default_rng(3)
+    img = rng.integers(60, 250, size=(2, 28, 28, 3)).astype(np.uint8)
+    np.testing.assert_allclose(enc(img), _reference(img, cfg), atol=2e-4)
+    # Another sky (the upper half): the lower patches' tokens do not move; per image they do.
+    night = img.copy()
+    night[:, :14] = rng.integers(0, 30, size=(2, 14, 28, 3))
+    lower = slice(2, 4)  # the 2 x 2 patch grid, row-major: patches 2 and 3 are the lower row
+    per_image = PatchProjEncoder(patchproj_config("patchproj_std", 28))
+    assert np.abs(np.asarray(enc(night))[:, lower] - np.asarray(enc(img))[:, lower]).max() < 1e-5
+    assert np.abs(np.asarray(per_image(night))[:, lower] - np.asarray(per_image(img))[:, lower]).max() > 0.05
+    # A frame at 30 % exposure barely moves any token.
+    dark = np.round(img.astype(np.float64) * 0.3).astype(np.uint8)
+    assert np.abs(np.asarray(enc(dark)) - np.asarray(enc(img))).mean() < 0.05
+    assert np.all(np.isfinite(np.asarray(enc(np.zeros((1, 28, 28, 3), np.uint8)))))
 
 
 def test_every_built_in_name_builds_its_own_encoder():

@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 ENCODER_CHOICES = ("dinov2_vits14", "dinov2_vitb14", "dinov2_vitl14", "patchproj", "patchproj_std", "patchproj_lcn",
-                  "patchproj_smooth")  # = nn.encoders.ENCODER_NAMES
+                  "patchproj_smooth", "patchproj_ground")  # = nn.encoders.ENCODER_NAMES
 
 
 def register(sub) -> None:

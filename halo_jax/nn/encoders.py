@@ -9,6 +9,7 @@
 | `patchproj_std` | `patchproj` on each image standardised by its own statistics   | none (seeded)      |
 | `patchproj_lcn` | `patchproj` on each patch standardised by its own statistics   | none (seeded)      |
 | `patchproj_smooth` | `patchproj_std` with spatially smooth projection filters    | none (seeded)      |
+| `patchproj_ground` | `patchproj` on each image standardised by its lower half    | none (seeded)      |
 
 `patchproj` (ours, for demos and tests where no DINOv2 weights exist) has the output shape of
 ViT-S/14: each 14 x 14 x 3 patch of the ImageNet-normalised image is projected by a fixed
@@ -26,7 +27,11 @@ filters (`PatchProjConfig.filter_sigma`, ours): each filter of the projection, a
 per channel, is blurred by a Gaussian of `filter_sigma` pixels within its patch and rescaled to
 its former norm. White random filters weigh every spatial frequency alike, so pixel noise moves
 their tokens as much as the scene does; the patch embeddings of encoders trained on natural
-images put most of their weight on low frequencies, where the images' energy is. It sees colour and
+images put most of their weight on low frequencies, where the images' energy is.
+`patchproj_ground` (`input_norm = 'lower_half'`) standardises each image by the channel means
+and pixel std of its lower half, the ground a forward-looking robot camera drives towards, as an
+exposure metered on the bottom of the frame: the sky, whatever its brightness, moves no
+statistic, and the patches keep their brightness relative to the ground. It sees colour and
 texture at patch resolution and nothing semantic. Its "weights hash" is the SHA-256 of the
 projection matrix, so a change of the generator is caught like a change of weights.
 
@@ -51,8 +56,9 @@ DINOV2_ENCODERS = {"dinov2_vits14": "vits14", "dinov2_vitb14": "vitb14", "dinov2
 # The built-in encoders by name -> their `PatchProjConfig` fields (the image size aside).
 PATCHPROJ_ENCODERS = {"patchproj": {"input_norm": "imagenet"}, "patchproj_std": {"input_norm": "per_image"},
                       "patchproj_lcn": {"input_norm": "per_patch"},
-                      "patchproj_smooth": {"input_norm": "per_image", "filter_sigma": 1.5}}
-INPUT_NORMS = ("imagenet", "per_image", "per_patch")
+                      "patchproj_smooth": {"input_norm": "per_image", "filter_sigma": 1.5},
+                      "patchproj_ground": {"input_norm": "lower_half"}}
+INPUT_NORMS = ("imagenet", "per_image", "per_patch", "lower_half")
 ENCODER_NAMES = (*DINOV2_ENCODERS, *PATCHPROJ_ENCODERS)
 
 
@@ -73,8 +79,9 @@ class PatchProjConfig:
     image standardised by its own channel means and its pixels' std, so a global change of
     exposure (a dark frame) does not move the features; 'per_patch': each patch standardised by
     the mean and std of its own pixels and channels (floor 0.01 of the full scale, ours), so
-    neither does a change of brightness or contrast uniform over a patch; part of the weights
-    hash."""
+    neither does a change of brightness or contrast uniform over a patch; 'lower_half': each
+    image standardised by the channel means and pixel std of its lower half (rows from H / 2 on,
+    ours), so neither exposure nor the sky moves the statistics; part of the weights hash."""
     filter_sigma: float = 0.0
     """std (pixels) of the Gaussian that blurs each projection filter within its patch before
     it is rescaled to its former norm (ours; 0: white filters, as drawn). Part of the weights
@@ -147,8 +154,9 @@ def _patchproj_apply(proj, pos, images, *, patch_size: int, input_norm: str = "i
     b, h, w, _ = images.shape
     p = patch_size
     x = images.astype(jnp.float32) * (1.0 / 255.0)
-    if input_norm == "per_image":  # the floor keeps a uniform (black) frame finite
-        x = (x - x.mean((1, 2), keepdims=True)) / (x.std((1, 2, 3), keepdims=True) + 1e-3)
+    if input_norm in ("per_image", "lower_half"):  # the floor keeps a uniform (black) frame finite
+        ref = x if input_norm == "per_image" else x[:, h // 2:]
+        x = (x - ref.mean((1, 2), keepdims=True)) / (ref.std((1, 2, 3), keepdims=True) + 1e-3)
     elif input_norm == "imagenet":
         x = (x - jnp.asarray(IMAGENET_MEAN, jnp.float32)) / jnp.asarray(IMAGENET_STD, jnp.float32)
     x = x.reshape(b, h // p, p, w // p, p, 3).transpose(0, 1, 3, 2, 4, 5).reshape(b, (h // p) * (w // p), p * p * 3)
@@ -172,7 +180,8 @@ class PatchProjEncoder:
     @property
     def name(self) -> str:
         """'patchproj' (ImageNet's input normalisation), 'patchproj_std' (per image),
-        'patchproj_lcn' (per patch) or 'patchproj_smooth' (per image, smooth filters)."""
+        'patchproj_lcn' (per patch), 'patchproj_smooth' (per image, smooth filters) or
+        'patchproj_ground' (by the image's lower half)."""
         return self.config.name
 
     @property
