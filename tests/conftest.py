@@ -22,9 +22,12 @@ os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 # XLA:CPU's MLIR fusion emitters spend most of a small program's compile time; its older
 # LLVM emitters compile the same programs with the same float32 semantics in about a third less
 # CPU time. Each program's LLVM module is also generated in one piece rather than split for
-# codegen threads: the two workers keep both cores busy, and the split costs CPU of its own
-# (tests/README.md gives the figures). Added to, never replacing, the user's flags.
-for _flag, _value in (("xla_cpu_use_fusion_emitters", "false"), ("xla_cpu_parallel_codegen_split_count", "1")):
+# codegen threads: the two workers keep both cores busy, and the split costs CPU of its own.
+# The few programs compiled with XLA's optimisations on (`xla_optimized`: closed loops that run
+# far longer than they compile) get LLVM's level 1 instead of 2 (the others' level is 0 whatever
+# this says). tests/README.md gives the figures. Added to, never replacing, the user's flags.
+for _flag, _value in (("xla_cpu_use_fusion_emitters", "false"), ("xla_cpu_parallel_codegen_split_count", "1"),
+                      ("xla_backend_optimization_level", "1")):
     if _flag not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --{_flag}={_value}").strip()
 os.environ.setdefault("MPLBACKEND", "Agg")
