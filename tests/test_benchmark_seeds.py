@@ -150,23 +150,25 @@ def test_live_oracle_reward_is_centred_on_the_experts_command_not_the_robots_twi
 
     robot, grid = RobotConfig.jackal(), ActionGridConfig()
     world = make_world("sidewalk", 0)
-    carry = expert_init(world, robot)
-    pose = world.start
+    carry = jax.jit(expert_init, static_argnums=1)(world, robot)
+    expert, reward = make_expert_policy(robot, dt=0.2), oracle_reward_fn(robot, grid, dt=0.2)
 
-    def obs(v, w):
-        return Observation(image=None, scan=jnp.zeros((1,), jnp.float32), pose=pose,
-                           velocity=jnp.asarray([v, w], jnp.float32), goal=goal_in_robot_frame(pose, world.goal),
-                           privileged=world)
+    @jax.jit  # one program for every check (the expert, the oracle and the targets by hand)
+    def probe(v, w):
+        obs = Observation(image=None, scan=jnp.zeros((1,), jnp.float32), pose=world.start,
+                          velocity=jnp.stack([v, w]), goal=goal_in_robot_frame(world.start, world.goal),
+                          privileged=world)
+        command, _ = expert(obs, carry)
+        cells = grid.actions(command)  # the 25 cells around the expert's command
+        answers, _, _ = frame_answers(world, world.start, command, world.ped_pos, world.ped_vel, robot)
+        by_hand = preference_scores(cells, command, answers[:4], answers[4], v_res=grid.v_res, w_res=grid.w_res)
+        return reward((obs, carry), cells), by_hand, answers[4]
 
-    command, _ = make_expert_policy(robot, dt=0.2)(obs(0.0, 0.0), carry)
-    cells = grid.actions(command)  # the 25 cells around the expert's command
-    reward = jax.jit(oracle_reward_fn(robot, grid, dt=0.2))
-    standing, turning = (np.asarray(reward((obs(v, w), carry), cells)) for v, w in ((0.0, 0.0), (robot.v_max, robot.w_max)))
+    standing, by_hand, danger = (np.asarray(x) for x in probe(jnp.float32(0.0), jnp.float32(0.0)))
+    turning = np.asarray(probe(jnp.float32(robot.v_max), jnp.float32(robot.w_max))[0])
     np.testing.assert_array_equal(standing, turning)
-    answers, _, _ = frame_answers(world, pose, command, world.ped_pos, world.ped_vel, robot)
-    assert not bool(answers[4])  # the start is no danger: the reference is the command itself
-    np.testing.assert_allclose(standing, preference_scores(cells, command, answers[:4], answers[4], v_res=grid.v_res,
-                                                           w_res=grid.w_res), rtol=1e-6)
+    assert not bool(danger)  # the start is no danger: the reference is the command itself
+    np.testing.assert_allclose(standing, by_hand, rtol=1e-6)
 
 
 def test_bc_loss_is_the_gaussian_nll_and_bc_fits_a_constant_action():

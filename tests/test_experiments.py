@@ -61,32 +61,38 @@ def test_halo_dwa_influence_bad_input_is_one_line_exit_2(tmp_path):
         assert "Traceback" not in p.stderr
 
 
-def _encoder_noise(*args):
-    return subprocess.run([sys.executable, str(ROOT / "experiments" / "encoder_noise.py"), *map(str, args)],
-                          capture_output=True, text=True, timeout=300)
+def _script(name):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"script_{name}", ROOT / "experiments" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
-def test_encoder_noise_bad_input_is_one_line_exit_2():
+def test_encoder_noise_bad_input_is_one_line_exit_2(capsys):
+    """(In process: its main(argv); usage errors exit through SystemExit, the rest return 2.)"""
+    main = _script("encoder_noise").main
     for args, needle in ((["--preset", "nope"], "nope"), (["--encoders", "dinov2_vits14"], "--encoders"),
                          (["--encoders", ","], "--encoders"), (["--layouts", "0"], "--layouts"),
                          (["--poses", "x"], "--poses")):
-        p = _encoder_noise(*args)
-        lines = p.stderr.strip().splitlines()
-        assert p.returncode == 2 and len(lines) == 1 and needle in lines[0], (args, p.stderr)
-        assert "Traceback" not in p.stderr
+        try:
+            code = main(args)
+        except SystemExit as e:
+            code = e.code
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(lines) == 1 and needle in lines[0], (args, lines)
+        assert "Traceback" not in lines[0]
 
 
 def test_encoder_noise_on_the_tiny_preset():
     """A lit scenario without noise renders the same pixels twice (cosine 1); in low light the
     smooth filters keep the tokens closer to their clean selves than the white ones do."""
-    import importlib.util
-    import json
-
-    spec = importlib.util.spec_from_file_location("encoder_noise", ROOT / "experiments" / "encoder_noise.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
     import contextlib
     import io
+    import json
+
+    mod = _script("encoder_noise")
 
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
@@ -123,7 +129,7 @@ def test_every_scripts_usage_error_is_one_line_exit_2(script, capsys):
     the scripts' `main(argv)`)."""
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location(f"script_{script.stem}", script)
+    spec = importlib.util.spec_from_file_location(f"script_{script.parent.name}_{script.stem}", script)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     with pytest.raises(SystemExit) as exc:
