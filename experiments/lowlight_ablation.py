@@ -29,9 +29,9 @@ from pathlib import Path
 import numpy as np
 
 from halo_jax.errors import InputError, OneLineParser
+from halo_jax.sim.families import DAY_SKY
 
 SCENARIO = "eval_lowlight"
-DAY_SKY = ((110, 150, 210), (200, 215, 230))  # the training families' sky (`WorldBuilder.build`'s default)
 # name -> (light, noise, sky): None keeps the scenario's own.
 VARIANTS = {
     "as_run": (None, None, None),
@@ -103,7 +103,8 @@ def load_run(run, robot_name=None, methods=("bc", "her_iql", "halo_iql")) -> dic
     i = scenarios.index(SCENARIO)
     sl = slice(i * trials, (i + 1) * trials)
     keys = jax.random.split(evaluation_key(p.eval), n)[sl]
-    bundles = {m: [read_policy_bundle(run / "bundles" / f"{m}_seed{s}.msgpack") for s in seeds] for m in methods}
+    paths = {m: [run / "bundles" / f"{m}_seed{s}.msgpack" for s in seeds] for m in methods}
+    bundles = {p: read_policy_bundle(p) for ps in paths.values() for p in ps}  # each file read once
     trials_npz = run / "eval" / ("trials.npz" if robot_name == robots[0] else f"trials_{robot_name}.npz")
     try:
         with np.load(trials_npz) as z:
@@ -113,9 +114,8 @@ def load_run(run, robot_name=None, methods=("bc", "her_iql", "halo_iql")) -> dic
     return {"run": run, "preset": p, "robot": robot_name, "seeds": seeds, "slice": sl, "keys": keys,
             "worlds": jax.tree.map(lambda x: x[sl], worlds), "encoder": make_encoder(p),
             "config": E.sim_config(p.eval, robot, render_cam), "table": table,
-            "networks": {m: b[0]["network"] for m, b in bundles.items()},
-            "params": {m: _stacked_params([run / "bundles" / f"{m}_seed{s}.msgpack" for s in seeds], read_policy_bundle)
-                       for m in methods}}
+            "networks": {m: bundles[ps[0]]["network"] for m, ps in paths.items()},
+            "params": {m: _stacked_params(ps, bundles.__getitem__) for m, ps in paths.items()}}
 
 
 def ablate(ctx: dict, variants=tuple(VARIANTS)) -> dict:

@@ -29,6 +29,10 @@ _FAR = 1.0e4  # where padding entries live (m)
 # ----------------------------------------------------------------------------- builder
 
 
+# The sky (zenith, horizon; RGB 0-255) of every family that names none: the training families' day sky.
+DAY_SKY = ((110, 150, 210), (200, 215, 230))
+
+
 class WorldBuilder:
     """Host-side scene under construction (NumPy); `build` pads it into a `World`."""
 
@@ -126,7 +130,7 @@ class WorldBuilder:
         c = pad(self.cyls, 8, s.max_cylinders, [_FAR, _FAR, 0.1, 0.1, 0, 0, 0, 0])
         p = pad(self.peds, 9, s.max_pedestrians, [_FAR, _FAR, 0, 0, 0.25, 1.7, 0, 0, 0])
         if sky is None:
-            sky = [[110, 150, 210], [200, 215, 230]]
+            sky = DAY_SKY
         f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
         return World(
             terrain=jnp.asarray(self.terrain, jnp.int32), terrain_rgb=jnp.asarray(terrain_rgb),
