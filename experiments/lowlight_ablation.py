@@ -3,16 +3,20 @@
     python experiments/lowlight_ablation.py --run results/demo [--robot husky]
                                             [--methods bc,her_iql,halo_iql]
 
-The low-light pavement differs from the training families' renderings in three ways: the light
-level (0.3 of full), Gaussian sensor noise (0.05) and a night sky (darker than the ground, where
-every training family's sky is brighter). This drives a finished run's own policy bundles (every
+The low-light pavement differs from the training families' day-lit renderings in three ways:
+the light level (0.3 of full), Gaussian sensor noise (0.05) and a night sky (darker than the
+ground, where the day sky is brighter; `DriveConfig.lighting = 'varied'` records training drives
+at night too). This drives a finished run's own policy bundles (every
 seed) in the run's own low-light trials (its trial worlds and trial keys, on `--robot`) as they
 are, and again with one or two of the three taken away: no noise; the training families' day
 sky (`halo_jax.sim.families`' default, under the same light); both; and full light without
 noise, where only the night sky is left. Printed (JSON) per variant and method: the success
 rate and the shares of the seed-trials that collide and that reach the goal. The first variant
-is the run's own closed loop, so its success equals the run's table (printed beside it) unless a
-float rounding differs. A diagnostic of the scenario, not a result: the benchmark's low-light
+is the run's own closed loop compiled for the low-light trials alone (the run's batches every
+scenario's trials): XLA:CPU rounds a batch of another size differently, and a trajectory that
+branches on it can end differently, so its success is the run's table (printed beside it) to
+within a trial or so. Every variant is the same program, so they compare with each other
+exactly. A diagnostic of the scenario, not a result: the benchmark's low-light
 scenario stays as it is.
 
 Bad input (no finished run, a robot the run did not drive, a method the run did not train) is

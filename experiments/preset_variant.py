@@ -3,7 +3,8 @@
     python experiments/preset_variant.py --preset demo --expert-drives 24 --danger-drives 12 \
         --out results/demo_drives24
 
-`--encoder patchproj_lcn` swaps the built-in encoder (features, reward model and policies).
+`--encoder patchproj_lcn` swaps the built-in encoder (features, reward model and policies);
+`--lighting varied` records each outdoor training drive at its own time of day (`DriveConfig.lighting`).
 Changes only what is asked (every other value is the preset's), records the changes in the run's
 `variant.json` and runs the whole pipeline into `--out` (resumable as `halo-jax benchmark` is: the
 same command again skips the finished stages). For experiments that isolate one difference
@@ -27,6 +28,8 @@ def _variant(p, a):
 
     changes = {}
     drives = {k: v for k, v in (("expert_drives", a.expert_drives), ("danger_drives", a.danger_drives)) if v}
+    if a.lighting:
+        drives["lighting"] = a.lighting
     if drives:
         p = dataclasses.replace(p, drives=dataclasses.replace(p.drives, **drives))
         changes.update({f"drives.{k}": v for k, v in drives.items()})
@@ -61,6 +64,7 @@ def main(argv=None) -> int:
     ap.add_argument("--reward-epochs", type=count, default=None, help="RewardTrainConfig.epochs")
     ap.add_argument("--encoder", default=None, help="a built-in patchproj encoder (halo_jax.nn.encoders), for "
                     "the features, the reward model's and the policies' configs alike")
+    ap.add_argument("--lighting", choices=("day", "varied"), default=None, help="DriveConfig.lighting")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
 

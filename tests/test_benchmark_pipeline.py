@@ -25,6 +25,7 @@ from halo_jax.benchmark import evaluate as E
 from halo_jax.benchmark.pipeline import MARKER_DIR, STAGES, run_benchmark
 from halo_jax.benchmark.presets import get_preset
 from halo_jax.benchmark.table import LADDER, METHODS, PAPER_TABLE1, SCENARIOS
+from halo_jax.sim.families import time_of_day
 
 OURS = ("dwa", "vanp", "her_td3bc", "her_iql", "halo_td3bc", "halo_iql", "halo_dwa")
 SEEDED = ("vanp", "her_td3bc", "her_iql", "halo_td3bc", "halo_iql", "halo_dwa", "bc", "oracle_iql", "oracle_td3bc",
@@ -244,6 +245,10 @@ def test_tiny_pipeline_writes_everything(tiny_run):
     assert sim["expert_drives"] == 4 and sim["danger_drives"] == 2
     # Every drive went through a real ROS 1 bag and the extractor.
     assert len(list((out / "bags").glob("*_Jackal.bag"))) == sim["bags"]
+    drives = json.loads((out / "bags" / "index.json").read_text())["drives"]
+    varied = get_preset("tiny").drives.lighting == "varied"
+    assert len(drives) == sim["bags"]
+    assert all(dr["time_of_day"] == (time_of_day(dr["seed"]) if varied else 0.0) for dr in drives)
     assert manifest["stages"]["extract"]["info"]["frames"] == sim["frames"]
     ans = manifest["stages"]["answer"]["info"]
     assert ans["frames"] == sim["frames"] and ans["yes_counts"]["danger"] >= 1

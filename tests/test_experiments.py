@@ -33,6 +33,7 @@ def test_preset_variant_bad_input_is_one_line_exit_2(tmp_path):
                          (["--preset", "nope", "--out", tmp_path / "o"], "nope"),
                          (["--encoder", "dinov2_vits14", "--out", tmp_path / "o"], "--encoder"),
                          (["--policy-steps", "7", "--out", tmp_path / "o"], "--steps"),
+                         (["--lighting", "dusk", "--out", tmp_path / "o"], "--lighting"),
                          (["--out", afile], str(afile))):
         p = _variant(*args)
         lines = p.stderr.strip().splitlines()

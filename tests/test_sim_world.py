@@ -75,6 +75,41 @@ def test_family_names_match_the_generators():
         assert int(F.make_world(family, 0, W.WorldShape()).family) == W.FAMILIES.index(family)
 
 
+def _leaves_equal(a, b):
+    import jax
+
+    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+def test_relight_moves_only_the_lighting_from_the_world_to_night():
+    world = F.make_world("sidewalk", 3)
+    assert _leaves_equal(F.relight(world, 0.0), world)
+    night = F.relight(world, 1.0)
+    np.testing.assert_allclose(float(night.light), F.NIGHT_LIGHT, rtol=1e-6)
+    np.testing.assert_allclose(float(night.noise), F.NIGHT_NOISE, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(night.sky_rgb) * 255.0, np.asarray(F.NIGHT_SKY), rtol=1e-5)
+    dusk = F.relight(world, 0.25)  # by hand: a quarter of the way from the day's values to the night's
+    np.testing.assert_allclose(float(dusk.light), 0.75 * 1.0 + 0.25 * F.NIGHT_LIGHT, rtol=1e-6)
+    np.testing.assert_allclose(float(dusk.noise), 0.25 * F.NIGHT_NOISE, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(dusk.sky_rgb[0]) * 255.0,
+                               0.75 * np.asarray(F.DAY_SKY[0]) + 0.25 * np.asarray(F.NIGHT_SKY[0]), rtol=1e-5)
+    lighting = ("light", "noise", "sky_rgb")
+    same = lambda w: w.replace(**{k: getattr(world, k) for k in lighting})  # noqa: E731
+    assert _leaves_equal(same(night), world) and _leaves_equal(same(dusk), world)
+    indoor = F.make_world("corridor", 3)  # its own sky is a ceiling: lit the same at every hour
+    assert _leaves_equal(F.relight(indoor, 1.0), indoor)
+    with pytest.raises(InputError, match="time of day"):
+        F.relight(world, 1.5)
+
+
+def test_time_of_day_is_seeded_and_uniform():
+    hours = np.array([F.time_of_day(s) for s in range(400)])
+    assert np.array_equal(hours, [F.time_of_day(s) for s in range(400)])
+    assert hours.min() >= 0.0 and hours.max() < 1.0
+    counts = np.histogram(hours, bins=4, range=(0, 1))[0]
+    assert counts.min() > 60, counts  # ~100 in each quarter for a uniform draw
+
+
 def test_bad_inputs():
     with pytest.raises(InputError, match="family"):
         F.make_world("moon", 0)

@@ -230,7 +230,7 @@ def stage_simulate(ctx: BenchmarkContext) -> dict:
     from halo_jax.sim.expert import run_danger, run_expert
     from halo_jax.sim.loop import SimConfig
     from halo_jax.sim.record import record_drive
-    from halo_jax.sim.families import make_world
+    from halo_jax.sim.families import make_world, relight, time_of_day
     from halo_jax.sim.world import TRAIN_FAMILIES, stack_worlds, unstack_world
 
     p = ctx.preset
@@ -242,6 +242,7 @@ def stage_simulate(ctx: BenchmarkContext) -> dict:
     cfg = SimConfig(robot=robot, camera=None, dt=d.dt, max_steps=d.max_steps)
     plan = [("expert", d.families[i % len(d.families)], d.seed + i) for i in range(d.expert_drives)]
     plan += [("danger", d.families[j % len(d.families)], d.seed + 10_000 + j) for j in range(d.danger_drives)]
+    hour = time_of_day if d.lighting == "varied" else (lambda seed: 0.0)
     drives = []
     with ctx.bar("simulate: drive", 2, "runs") as advance:
         for kind in ("expert", "danger"):
@@ -249,7 +250,7 @@ def stage_simulate(ctx: BenchmarkContext) -> dict:
             if not rows:
                 advance()
                 continue
-            worlds = stack_worlds([make_world(fam, seed) for _, fam, seed in rows])
+            worlds = stack_worlds([relight(make_world(fam, seed), hour(seed)) for _, fam, seed in rows])
             if kind == "expert":
                 final, trace = run_expert(worlds, _key(p.seed, 2), robot, cfg)
                 n_keep = np.asarray(trace.active).sum(-1)
@@ -258,7 +259,8 @@ def stage_simulate(ctx: BenchmarkContext) -> dict:
                 trace, n_keep = run_danger(worlds, _key(p.seed, 3), robot, cfg, keep_s=d.danger_keep_s)
                 reached = collided = np.zeros(len(rows), bool)  # cut before the collision
             for r, (i, fam, seed) in enumerate(rows):
-                drives.append({"index": i, "kind": kind, "family": fam, "seed": seed, "steps": int(n_keep[r]),
+                drives.append({"index": i, "kind": kind, "family": fam, "seed": seed, "time_of_day": hour(seed),
+                               "steps": int(n_keep[r]),
                                "world": unstack_world(worlds, r), "trace": jax.tree.map(lambda x: x[r], trace),
                                "reached": bool(reached[r]), "collided": bool(collided[r])})
             advance()

@@ -65,6 +65,10 @@ class DriveConfig:
       danger_keep_s: a danger run keeps frames until its held action would collide within this
         (s; ours: 1.0, see `halo_jax.sim.expert.cut_danger_trace`).
       frame_noise: render the recorded frames with the world's sensor noise (ours: True).
+      lighting: 'day' (every outdoor drive under its family's day light and sky) or 'varied'
+        (each outdoor drive at its own time of day from day to night, drawn from its world seed:
+        `halo_jax.sim.families.time_of_day`, `relight`; the layouts and the drives stay the same,
+        only their frames change). Ours: 'day'.
     """
 
     families: tuple[str, ...] = ("sidewalk", "plaza", "corridor", "street")
@@ -75,6 +79,11 @@ class DriveConfig:
     max_steps: int = 200
     danger_keep_s: float = 1.0
     frame_noise: bool = True
+    lighting: str = "day"
+
+    def __post_init__(self):
+        if self.lighting not in ("day", "varied"):
+            raise InputError(f"drives.lighting: 'day' or 'varied', got {self.lighting!r}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -19,7 +19,7 @@ from halo_jax.errors import InputError
 from halo_jax.sim.world import (CROSSWALK, EVAL_SCENARIOS, FAMILIES, FLOOR, GRASS, ROAD, SIDEWALK,
                                 TRAIN_FAMILIES, World, WorldShape)
 
-__all__ = ["WorldBuilder", "make_world", "FAMILIES", "TRAIN_FAMILIES", "EVAL_SCENARIOS"]
+__all__ = ["WorldBuilder", "make_world", "relight", "time_of_day", "FAMILIES", "TRAIN_FAMILIES", "EVAL_SCENARIOS"]
 
 # Base colours (RGB 0..255, ours).
 _PALETTE = np.array([[74, 122, 52], [168, 166, 158], [58, 58, 64], [58, 58, 64], [186, 168, 140]], np.float32)
@@ -31,6 +31,12 @@ _FAR = 1.0e4  # where padding entries live (m)
 
 # The sky (zenith, horizon; RGB 0-255) of every family that names none: the training families' day sky.
 DAY_SKY = ((110, 150, 210), (200, 215, 230))
+# The far end of the training drives' time of day (`relight`, t = 1; ours): a night sky, light
+# 0.25 and sensor noise 0.06. The low-light scenario's values (light 0.3, noise 0.05, its own
+# night sky) lie inside the range t in [0, 1] spans.
+NIGHT_SKY = ((10, 12, 28), (36, 36, 54))
+NIGHT_LIGHT = 0.25
+NIGHT_NOISE = 0.06
 
 
 class WorldBuilder:
@@ -399,6 +405,28 @@ _GENERATORS = {
 }
 # The generators cover exactly the families the `World` type names, in its index order.
 assert tuple(_GENERATORS) == FAMILIES, (tuple(_GENERATORS), FAMILIES)
+
+
+def time_of_day(seed: int) -> float:
+    """A training drive's time of day in [0, 1) (0: day, 1: night), drawn uniformly from its world
+    seed (seeded NumPy: the same seed gives the same draw; independent of the world's layout)."""
+    return float(np.random.default_rng([int(seed), 0x11647]).uniform())
+
+
+def relight(world: World, t: float) -> World:
+    """`world` at time of day `t` in [0, 1]: the light level, the sensor noise and the sky move
+    linearly from the world's own (t = 0) to night (`NIGHT_LIGHT`, `NIGHT_NOISE`, `NIGHT_SKY`;
+    ours). Only the lighting changes: the layout, the walkers and the ground's colours stay, so a
+    drive in a relit world is the same drive. A family that names its own sky (indoors: a ceiling)
+    is lit the same at every hour and comes back as it is."""
+    if not 0.0 <= t <= 1.0:
+        raise InputError(f"time of day: must be in [0, 1], got {t}")
+    if "sky" in _GENERATORS[FAMILIES[int(world.family)]][1]:
+        return world
+    lerp = lambda a, b: (1 - t) * np.asarray(a, np.float32) + t * np.asarray(b, np.float32)  # noqa: E731
+    return world.replace(light=jnp.asarray(lerp(world.light, NIGHT_LIGHT), jnp.float32),
+                         noise=jnp.asarray(lerp(world.noise, NIGHT_NOISE), jnp.float32),
+                         sky_rgb=jnp.asarray(lerp(world.sky_rgb, np.asarray(NIGHT_SKY) / 255.0), jnp.float32))
 
 
 def make_world(family: str, seed: int, shape: WorldShape = WorldShape()) -> World:
