@@ -213,6 +213,6 @@ def test_preset_seeds_and_ladder_fields():
         dataclasses.replace(tiny, ladder=("bc", "oracle_dwa", "bc"))
     with pytest.raises(InputError, match="seeds"):
         dataclasses.replace(tiny, seeds=0)
-    assert {get_preset(n).drives.lighting for n in ("tiny", "demo", "standard")} == {"day"}
+    assert {get_preset(n).drives.lighting for n in ("tiny", "demo", "standard")} == {"varied"}
     with pytest.raises(InputError, match="drives.lighting"):
         dataclasses.replace(tiny.drives, lighting="dusk")

@@ -16,7 +16,7 @@ Camera consistency (one camera, three places):
 * the closed loop renders `encoder_view(image_px, resize_px)` directly (the same pixels as the
   crop), and the reward model's trajectory masks use that same camera.
 
-`demo` uses the built-in `patchproj_std` encoder at 112 px (64 patches), a one-layer reward
+`demo` uses the built-in `patchproj_smooth` encoder at 112 px (64 patches), a one-layer reward
 model, pooled critics and three training seeds; `standard` the same networks with more drives,
 updates and trials, five seeds and the whole diagnostic ladder (docs/benchmark.md gives their
 stage times and budgets). `paper` uses DINOv2 ViT-S/14 at 224 px and the paper's model and
@@ -68,7 +68,8 @@ class DriveConfig:
       lighting: 'day' (every outdoor drive under its family's day light and sky) or 'varied'
         (each outdoor drive at its own time of day from day to night, drawn from its world seed:
         `halo_jax.sim.families.time_of_day`, `relight`; the layouts and the drives stay the same,
-        only their frames change). Ours: 'day'.
+        only their frames change). Ours: 'varied' (every preset; docs/benchmark.md, "Training
+        drives at every hour").
     """
 
     families: tuple[str, ...] = ("sidewalk", "plaza", "corridor", "street")
@@ -79,7 +80,7 @@ class DriveConfig:
     max_steps: int = 200
     danger_keep_s: float = 1.0
     frame_noise: bool = True
-    lighting: str = "day"
+    lighting: str = "varied"
 
     def __post_init__(self):
         if self.lighting not in ("day", "varied"):
@@ -348,19 +349,22 @@ def _tiny() -> BenchmarkPreset:
 def _demo() -> BenchmarkPreset:
     image = 112
     kw = dict(d_model=128, num_layers=1, num_heads=4, mlp_dim=256, head_hidden=(128, 128))
-    # patchproj_std: each frame standardised by its own statistics before the projection. With
-    # ImageNet's fixed normalisation the dark low-light frames' features lay at an RMS z-score of
-    # 6.6 from every training frame and no learned policy drove there (docs/benchmark.md,
-    # experiments on the learned path).
-    model = _model(image, "patchproj_std", **kw)
+    # patchproj_smooth: each frame standardised by its own statistics before the projection
+    # (with ImageNet's fixed normalisation the dark low-light frames' features lay at an RMS
+    # z-score of 6.6 from every training frame and no learned policy drove there), through
+    # filters blurred 1.5 px, whose tokens the low-light sensor noise moves less (cosine to the
+    # clean token 0.976 against 0.815). With the training drives at every hour it lifted every
+    # camera policy network in low light (docs/benchmark.md, "Training drives at every hour").
+    encoder = "patchproj_smooth"
+    model = _model(image, encoder, **kw)
     # The Q networks read the pooled features (`NetworkConfig.critic = 'pooled'`, ours): the
     # reward model's structure as critics made one IQL run of 1000 updates of 64 cost 42-70 s,
     # and that budget left every policy under-trained. The trunk config still names the features.
-    trunk = _model(image, "patchproj_std", d_model=32, num_layers=1, num_heads=2, mlp_dim=64, head_hidden=(64, 64),
+    trunk = _model(image, encoder, d_model=32, num_layers=1, num_heads=2, mlp_dim=64, head_hidden=(64, 64),
                    transformer_dropout=0.0, head_dropout=0.0)
     loop = dict(steps=1500, batch_size=256, updates_per_call=100, eval_every=500, checkpoint_every=1500)
     return BenchmarkPreset(
-        name="demo", seed=0, robot="jackal", encoder="patchproj_std", image_px=image, resize_px=128,
+        name="demo", seed=0, robot="jackal", encoder=encoder, image_px=image, resize_px=128,
         drives=DriveConfig(expert_drives=16, danger_drives=8, max_steps=200),
         extract=ExtractConfig(rate_hz=5.0, gap_s=0.5),
         # 12 epochs: the warm-up and one cosine cycle, so the S = 3 reward models fit the budget;
