@@ -352,9 +352,9 @@ def _demo() -> BenchmarkPreset:
     # patchproj_smooth: each frame standardised by its own statistics before the projection
     # (with ImageNet's fixed normalisation the dark low-light frames' features lay at an RMS
     # z-score of 6.6 from every training frame and no learned policy drove there), through
-    # filters blurred 1.5 px, whose tokens the low-light sensor noise moves less (cosine to the
-    # clean token 0.976 against 0.815). With the training drives at every hour it lifted every
-    # camera policy network in low light (docs/benchmark.md, "Training drives at every hour").
+    # filters blurred 1.5 px, whose tokens the low-light sensor noise hardly moves (docs/encoder.md).
+    # With the training drives at every hour it lifted the camera policy networks in low light
+    # (docs/benchmark.md, "Training drives at every hour").
     encoder = "patchproj_smooth"
     model = _model(image, encoder, **kw)
     # The Q networks read the pooled features (`NetworkConfig.critic = 'pooled'`, ours): the
