@@ -312,6 +312,24 @@ def train_data() -> TrainingData:
     return TrainingData()
 
 
+@pytest.fixture(scope="session")
+def load_script():
+    """`load_script("experiments/name.py")`: a script of the repository (experiments/, data_tools/)
+    loaded as a module, so a test calls its functions and `main(argv)` in process."""
+    import importlib.util
+
+    root = Path(__file__).resolve().parents[1]
+
+    def load(relpath: str):
+        path = root / relpath
+        spec = importlib.util.spec_from_file_location(f"script_{path.parent.name}_{path.stem}", path)
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+
+    return load
+
+
 # --- scheduling on the two xdist workers ----------------------------------------------------
 # `--dist loadgroup` hands out one group at a time, in collection order, to whichever worker is
 # free. Every module is one group, as with loadfile: its module fixtures are built once, and its

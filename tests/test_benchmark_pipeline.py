@@ -547,17 +547,11 @@ def test_cli_out_is_a_file_or_foreign_directory(tmp_path):
     assert sorted(p.name for p in d.iterdir()) == ["mine.txt"]
 
 
-def test_reward_experiments_ceilings_read_the_source_asked_for(tiny_run, capsys):
+def test_reward_experiments_ceilings_read_the_source_asked_for(tiny_run, capsys, load_script):
     """experiments/reward_experiments.py on the tiny run: `--privileged` reads the privileged
     rung's features (the kNN probe of the features changes) on the same split and answers (the
     ceilings that read only the targets and masks do not); an unknown preset is one line, exit 2."""
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "experiments" / "reward_experiments.py"
-    spec = importlib.util.spec_from_file_location("reward_experiments", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_script("experiments/reward_experiments.py")
     out, _, _ = tiny_run
     results = []
     for extra in ([], ["--privileged"]):
@@ -581,17 +575,11 @@ def test_reward_experiments_ceilings_read_the_source_asked_for(tiny_run, capsys)
     assert len(err) == 1 and "--preset: 'nope'" in err[0]
 
 
-def test_halo_dwa_influence_drives_the_runs_trials_and_counts_its_steps(tiny_run):
+def test_halo_dwa_influence_drives_the_runs_trials_and_counts_its_steps(tiny_run, load_script):
     """experiments/halo_dwa_influence.py on the tiny run: its drive is the run's HALO + DWA (the
     same steps and successes as trials.npz), it counts exactly the running steps, and the share of
     choices the reward changed is 0 with a constant reward and above 0 with one scaled up."""
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "experiments" / "halo_dwa_influence.py"
-    spec = importlib.util.spec_from_file_location("halo_dwa_influence", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_script("experiments/halo_dwa_influence.py")
     out, _, _ = tiny_run
     ctx = mod.load_run(out)
     got = mod.influence(ctx)
@@ -618,17 +606,11 @@ def test_halo_dwa_influence_drives_the_runs_trials_and_counts_its_steps(tiny_run
     assert mod.load_run(out, lambda_halo=0.5)["preset"].dwa.lambda_halo == 0.5
 
 
-def test_lowlight_ablation_drives_the_runs_lowlight_trials_and_varies_only_its_world(tiny_run):
+def test_lowlight_ablation_drives_the_runs_lowlight_trials_and_varies_only_its_world(tiny_run, load_script):
     """experiments/lowlight_ablation.py on the tiny run: its first variant is the run's own closed
     loop (the same successes as trials.npz), each variant replaces only what it names, and bad
     input is one line, exit 2."""
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "experiments" / "lowlight_ablation.py"
-    spec = importlib.util.spec_from_file_location("lowlight_ablation", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_script("experiments/lowlight_ablation.py")
     out, _, _ = tiny_run
     ctx = mod.load_run(out, methods=("bc",))
     tiny = get_preset("tiny").eval

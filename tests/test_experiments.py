@@ -62,18 +62,9 @@ def test_halo_dwa_influence_bad_input_is_one_line_exit_2(tmp_path):
         assert "Traceback" not in p.stderr
 
 
-def _script(name):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(f"script_{name}", ROOT / "experiments" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_encoder_noise_bad_input_is_one_line_exit_2(capsys):
+def test_encoder_noise_bad_input_is_one_line_exit_2(capsys, load_script):
     """(In process: its main(argv); usage errors exit through SystemExit, the rest return 2.)"""
-    main = _script("encoder_noise").main
+    main = load_script("experiments/encoder_noise.py").main
     for args, needle in ((["--preset", "nope"], "nope"), (["--encoders", "dinov2_vits14"], "--encoders"),
                          (["--encoders", ","], "--encoders"), (["--layouts", "0"], "--layouts"),
                          (["--poses", "x"], "--poses")):
@@ -86,14 +77,14 @@ def test_encoder_noise_bad_input_is_one_line_exit_2(capsys):
         assert "Traceback" not in lines[0]
 
 
-def test_encoder_noise_on_the_tiny_preset():
+def test_encoder_noise_on_the_tiny_preset(load_script):
     """A lit scenario without noise renders the same pixels twice (cosine 1); in low light the
     smooth filters keep the tokens closer to their clean selves than the white ones do."""
     import contextlib
     import io
     import json
 
-    mod = _script("encoder_noise")
+    mod = load_script("experiments/encoder_noise.py")
 
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
@@ -125,14 +116,10 @@ SCRIPTS = sorted(p for d in ("experiments", "data_tools") for p in (ROOT / d).gl
 
 
 @pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: f"{p.parent.name}/{p.name}")
-def test_every_scripts_usage_error_is_one_line_exit_2(script, capsys):
+def test_every_scripts_usage_error_is_one_line_exit_2(script, capsys, load_script):
     """An unknown flag: one stderr line pointing at --help, exit 2, no usage block (in process:
     the scripts' `main(argv)`)."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(f"script_{script.parent.name}_{script.stem}", script)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_script(str(script.relative_to(ROOT)))
     with pytest.raises(SystemExit) as exc:
         mod.main(["--no-such-flag"])
     lines = capsys.readouterr().err.strip().splitlines()

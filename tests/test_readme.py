@@ -153,15 +153,11 @@ def test_readme_pipeline_runs_as_written(tmp_path):
 
 
 
-def test_scan_answers_rule_by_hand():
+def test_scan_answers_rule_by_hand(load_script):
     """The stand-in annotator of step 2 (data_tools/scan_answers.py), on hand-made scans."""
-    import importlib.util
-
     import numpy as np
 
-    spec = importlib.util.spec_from_file_location("scan_answers", ROOT / "data_tools" / "scan_answers.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_script("data_tools/scan_answers.py")
     angles = np.radians([-45.0, 0.0, 45.0, 180.0])  # right, ahead, left, behind
     ranges = np.array([[3.0, 3.0, 3.0, 0.1],     # open: all but danger (behind does not count)
                        [0.5, 3.0, 3.0, 9.0],     # wall on the right

@@ -2,8 +2,6 @@
 experiment script writes its table and plot (a one-step smoke run of experiments/sweep_reward.py)."""
 
 import csv
-import importlib.util
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -15,7 +13,6 @@ from halo_jax.reward.train import RewardTrainConfig, make_reward_train
 
 MODEL = RewardModelConfig(d_model=16, num_heads=2, num_layers=0, mlp_dim=32, head_hidden=(16, 16),
                           transformer_dropout=0.0, head_dropout=0.0)
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _episodes(root, train_data):
@@ -44,11 +41,9 @@ def test_vmapped_sweep_equals_separate_runs_and_writes_report(tmp_path, train_da
     assert (tmp_path / "sweep" / "sweep_curves.png").stat().st_size > 0
 
 
-def test_sweep_experiment_script_smoke(tmp_path, capsys, train_data):
+def test_sweep_experiment_script_smoke(tmp_path, capsys, train_data, load_script):
     eps = _episodes(tmp_path, train_data)
-    spec = importlib.util.spec_from_file_location("sweep_reward", REPO / "experiments" / "sweep_reward.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_script("experiments/sweep_reward.py")
     out = tmp_path / "runs"
     rc = mod.main([*map(str, eps), "--out", str(out), "--epochs", "1", "--batch-size", "4", "--warmup-epochs", "0",
                    "--t0", "1", "--val-fraction", "0.5", "--d-model", "16", "--layers", "0", "--heads", "2",
