@@ -108,7 +108,7 @@ def load_run(run, robot_name=None, methods=("bc", "her_iql", "halo_iql")) -> dic
     sl = slice(i * trials, (i + 1) * trials)
     keys = jax.random.split(evaluation_key(p.eval), n)[sl]
     paths = {m: [run / "bundles" / f"{m}_seed{s}.msgpack" for s in seeds] for m in methods}
-    bundles = {p: read_policy_bundle(p) for ps in paths.values() for p in ps}  # each file read once
+    bundles = {path: read_policy_bundle(path) for ps in paths.values() for path in ps}  # each file read once
     trials_npz = run / "eval" / ("trials.npz" if robot_name == robots[0] else f"trials_{robot_name}.npz")
     try:
         with np.load(trials_npz) as z:

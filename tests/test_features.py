@@ -39,6 +39,14 @@ def files(ep) -> set[str]:
 # the evaluation transform
 # ----------------------------------------------------------------------------------------------
 
+def test_the_cli_encoder_choices_are_the_library_encoders():
+    """`halo-jax features --encoder`'s list (kept by hand so the parser imports no model code)."""
+    from halo_jax.commands.features import ENCODER_CHOICES
+    from halo_jax.nn.encoders import ENCODER_NAMES
+
+    assert ENCODER_CHOICES == ENCODER_NAMES
+
+
 def test_eval_transform_geometry_by_hand():
     g = EvalTransform().geometry(720, 1280)  # SCAND frame
     # short 720 -> 256, long int(256 * 1280 / 720) = int(455.1) = 455; top = 32 / 2, left = round(115.5) = 116
