@@ -15,7 +15,13 @@ import time
 from pathlib import Path
 
 
-def main(out: str = "docs/img/annotate.png") -> int:
+def main(argv=None) -> int:
+    from halo_jax.errors import OneLineParser
+
+    ap = OneLineParser(description=__doc__.splitlines()[0])
+    ap.add_argument("out", nargs="?", default="docs/img/annotate.png", help="PNG to write (default: %(default)s)")
+    out = ap.parse_args(argv).out
+
     from halo_jax.annotate.browser import headless_chromium
     from halo_jax.annotate.demo import synthetic_episode
     from halo_jax.annotate.server import make_server
@@ -55,4 +61,4 @@ def main(out: str = "docs/img/annotate.png") -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(*sys.argv[1:2]))
+    sys.exit(main())

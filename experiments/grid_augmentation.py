@@ -31,7 +31,16 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="results/grid_aug")
     ap.add_argument("--steps", type=int, default=None, help="IQL updates (default: the preset's)")
     args = ap.parse_args(argv)
+    from halo_jax.errors import InputError
 
+    try:
+        return _augment(args)
+    except InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+def _augment(args) -> int:
     from halo_jax.benchmark import evaluate as E
     from halo_jax.benchmark.pipeline import BenchmarkContext, _episode_dirs, evaluation_key, make_encoder
     from halo_jax.benchmark.presets import get_preset
@@ -118,10 +127,4 @@ def _markdown(rows: dict, args) -> str:
 
 
 if __name__ == "__main__":
-    from halo_jax.errors import InputError
-
-    try:
-        sys.exit(main())
-    except InputError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    sys.exit(main())

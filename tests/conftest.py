@@ -82,17 +82,27 @@ class BadInputChecker:
     line, it matches `match` (the file or field it names) and holds no traceback; every path in
     `inputs` is byte-for-byte unchanged; every path in `outputs` is as it was before (absent if
     it was absent). In-process by default (fast); `subprocess=True` for crashes that would take
-    the test process down (segfaults) or need a fresh interpreter.
+    the test process down (segfaults) or need a fresh interpreter. `script="experiments/x.py"`
+    runs that script's `main(argv)` in process instead of `halo-jax` (that each script also runs
+    from the command line: test_experiments.py's `--help` check of every script).
     """
 
     def __init__(self, capsys):
         self.capsys = capsys
 
     def check(self, argv, *, inputs=(), outputs=(), match=None, subprocess_run=False, cwd=None,
-              timeout=120) -> str:
+              timeout=120, script: str | None = None) -> str:
         argv = [str(a) for a in argv]
         before = {str(p): tree_digest(p) for p in (*inputs, *outputs)}
-        if subprocess_run:
+        if script is not None:
+            main = load_repo_script(script).main
+            self.capsys.readouterr()
+            try:
+                code = main(argv)
+            except SystemExit as e:  # argparse errors
+                code = e.code
+            err = self.capsys.readouterr().err
+        elif subprocess_run:
             r = subprocess.run([sys.executable, "-m", "halo_jax.cli", *argv], capture_output=True,
                                text=True, cwd=cwd, timeout=timeout)
             code, err = r.returncode, r.stderr
@@ -312,22 +322,22 @@ def train_data() -> TrainingData:
     return TrainingData()
 
 
+def load_repo_script(relpath: str):
+    """A script of the repository (experiments/, data_tools/) loaded as a module."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / relpath
+    spec = importlib.util.spec_from_file_location(f"script_{path.parent.name}_{path.stem}", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 @pytest.fixture(scope="session")
 def load_script():
     """`load_script("experiments/name.py")`: a script of the repository (experiments/, data_tools/)
     loaded as a module, so a test calls its functions and `main(argv)` in process."""
-    import importlib.util
-
-    root = Path(__file__).resolve().parents[1]
-
-    def load(relpath: str):
-        path = root / relpath
-        spec = importlib.util.spec_from_file_location(f"script_{path.parent.name}_{path.stem}", path)
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
-        return mod
-
-    return load
+    return load_repo_script
 
 
 # --- scheduling on the two xdist workers ----------------------------------------------------

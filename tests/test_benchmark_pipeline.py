@@ -13,8 +13,6 @@ import dataclasses
 import io
 import json
 import shutil
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -517,34 +515,23 @@ def test_cli_ladder_picks_the_rows_and_the_run_is_its_own(tiny_run, bad_input, t
 # ----------------------------------------------------------------------------- CLI bad input
 
 
-def _cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "halo_jax.cli", "benchmark", *args], capture_output=True, text=True,
-                          cwd=cwd)
-
-
-def test_cli_paper_preset_without_weights_is_one_line_exit_2(tmp_path):
+def test_cli_paper_preset_without_weights_is_one_line_exit_2(tmp_path, bad_input):
     out = tmp_path / "paper_run"
-    r = _cli("--preset", "paper", "--out", str(out), "--no-progress")
-    assert r.returncode == 2
-    assert len(r.stderr.strip().splitlines()) == 1 and "--weights" in r.stderr
-    assert not out.exists()  # nothing written
-    r = _cli("--preset", "paper", "--out", str(out), "--weights", str(tmp_path / "missing.pth"))
-    assert r.returncode == 2 and "no such file" in r.stderr and len(r.stderr.strip().splitlines()) == 1
-    assert not out.exists()
+    bad_input.check(["benchmark", "--preset", "paper", "--out", out, "--no-progress"], outputs=[out],
+                    match="--weights")
+    bad_input.check(["benchmark", "--preset", "paper", "--out", out, "--weights", tmp_path / "missing.pth"],
+                    outputs=[out], match="no such file")
 
 
-def test_cli_out_is_a_file_or_foreign_directory(tmp_path):
+def test_cli_out_is_a_file_or_foreign_directory(tmp_path, bad_input):
     f = tmp_path / "file"
     f.write_text("keep me")
-    r = _cli("--preset", "tiny", "--out", str(f), "--no-progress")
-    assert r.returncode == 2 and "not a directory" in r.stderr and len(r.stderr.strip().splitlines()) == 1
-    assert f.read_text() == "keep me"
+    bad_input.check(["benchmark", "--preset", "tiny", "--out", f, "--no-progress"], inputs=[f],
+                    match="not a directory")
     d = tmp_path / "dir"
     d.mkdir()
     (d / "mine.txt").write_text("x")
-    r = _cli("--preset", "tiny", "--out", str(d), "--no-progress")
-    assert r.returncode == 2 and "not empty" in r.stderr
-    assert sorted(p.name for p in d.iterdir()) == ["mine.txt"]
+    bad_input.check(["benchmark", "--preset", "tiny", "--out", d, "--no-progress"], inputs=[d], match="not empty")
 
 
 def test_reward_experiments_ceilings_read_the_source_asked_for(tiny_run, capsys, load_script):
@@ -575,6 +562,9 @@ def test_reward_experiments_ceilings_read_the_source_asked_for(tiny_run, capsys,
     assert len(err) == 1 and "--preset: 'nope'" in err[0]
 
 
+# Its three drives of the run's trials run longer than they compile: 11.7 process CPU s with
+# XLA's optimisations on, 21.0 off (the tiny run's bundles, fresh process each; ours).
+@pytest.mark.usefixtures("xla_optimized_test")
 def test_halo_dwa_influence_drives_the_runs_trials_and_counts_its_steps(tiny_run, load_script):
     """experiments/halo_dwa_influence.py on the tiny run: its drive is the run's HALO + DWA (the
     same steps and successes as trials.npz), it counts exactly the running steps, and the share of

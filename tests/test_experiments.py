@@ -1,5 +1,6 @@
 """The input checks of the scripts under experiments/ and data_tools/ (their full runs are documented in docs/)."""
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -9,23 +10,15 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_grid_augmentation_without_a_finished_run_is_one_line_exit_2(tmp_path):
+def test_grid_augmentation_without_a_finished_run_is_one_line_exit_2(tmp_path, bad_input):
     run = tmp_path / "not_a_run"
     run.mkdir()
-    p = subprocess.run([sys.executable, str(ROOT / "experiments" / "grid_augmentation.py"), "--run", str(run),
-                        "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
-    assert p.returncode == 2
-    lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1 and "reward.msgpack" in lines[0] and "halo-jax benchmark" in lines[0]
-    assert not (tmp_path / "out").exists()
+    line = bad_input.check(["--run", run, "--out", tmp_path / "out"], script="experiments/grid_augmentation.py",
+                           outputs=[tmp_path / "out"], match="reward.msgpack")
+    assert "halo-jax benchmark" in line
 
 
-def _variant(*args):
-    return subprocess.run([sys.executable, str(ROOT / "experiments" / "preset_variant.py"), *map(str, args)],
-                          capture_output=True, text=True, timeout=120)
-
-
-def test_preset_variant_bad_input_is_one_line_exit_2(tmp_path):
+def test_preset_variant_bad_input_is_one_line_exit_2(tmp_path, bad_input):
     afile = tmp_path / "afile"
     afile.write_text("keep me")
     for args, needle in ((["--expert-drives", "0", "--out", tmp_path / "o"], "--expert-drives"),
@@ -35,17 +28,13 @@ def test_preset_variant_bad_input_is_one_line_exit_2(tmp_path):
                          (["--policy-steps", "7", "--out", tmp_path / "o"], "--steps"),
                          (["--lighting", "dusk", "--out", tmp_path / "o"], "--lighting"),
                          (["--out", afile], str(afile))):
-        p = _variant(*args)
-        lines = p.stderr.strip().splitlines()
-        assert p.returncode == 2 and len(lines) == 1 and needle in lines[0], (args, p.stderr)
-        assert "Traceback" not in p.stderr
-    assert not (tmp_path / "o").exists() and afile.read_text() == "keep me"
+        bad_input.check(args, script="experiments/preset_variant.py", inputs=[afile], outputs=[tmp_path / "o"],
+                        match=re.escape(needle))
 
 
-def test_halo_dwa_influence_bad_input_is_one_line_exit_2(tmp_path):
+def test_halo_dwa_influence_bad_input_is_one_line_exit_2(tmp_path, bad_input):
     """No finished run, or a robot the run did not drive: one line naming it, exit 2 (the
     drive itself: test_benchmark_pipeline's test on the tiny run)."""
-    script = str(ROOT / "experiments" / "halo_dwa_influence.py")
     (tmp_path / "half").mkdir()
     (tmp_path / "half" / "manifest.json").write_text("{not json")
     (tmp_path / "half" / "eval").mkdir()
@@ -56,10 +45,8 @@ def test_halo_dwa_influence_bad_input_is_one_line_exit_2(tmp_path):
                          (["--run", tmp_path / "half", "--nope"], "--nope"),
                          (["--run", tmp_path / "half", "--lambda-halo", "-1"], "--lambda-halo"),
                          (["--run", tmp_path / "half", "--lambda-halo", "nan"], "--lambda-halo")):
-        p = subprocess.run([sys.executable, script, *map(str, args)], capture_output=True, text=True, timeout=120)
-        lines = p.stderr.strip().splitlines()
-        assert p.returncode == 2 and len(lines) == 1 and needle in lines[0], (args, p.stderr)
-        assert "Traceback" not in p.stderr
+        bad_input.check(args, script="experiments/halo_dwa_influence.py", inputs=[tmp_path / "half"],
+                        match=re.escape(needle))
 
 
 def test_encoder_noise_bad_input_is_one_line_exit_2(capsys, load_script):
@@ -99,20 +86,26 @@ def test_encoder_noise_on_the_tiny_preset(load_script):
             < r["patchproj_smooth"]["eval_lowlight"]["degraded_vs_clean"] < 1.0)
 
 
-def test_lowlight_ablation_without_a_finished_run_is_one_line_exit_2(tmp_path):
+def test_lowlight_ablation_without_a_finished_run_is_one_line_exit_2(tmp_path, bad_input):
     """(Its drive: test_benchmark_pipeline's test on the tiny run.)"""
-    script = str(ROOT / "experiments" / "lowlight_ablation.py")
     for args, needle in ((["--run", tmp_path / "none"], "manifest.json: missing"),
                          (["--run", tmp_path, "--methods", ","], "--methods"),
                          (["--run", tmp_path, "--nope"], "--nope")):
-        p = subprocess.run([sys.executable, script, *map(str, args)], capture_output=True, text=True, timeout=120)
-        lines = p.stderr.strip().splitlines()
-        assert p.returncode == 2 and len(lines) == 1 and needle in lines[0], (args, p.stderr)
-        assert "Traceback" not in p.stderr
+        bad_input.check(args, script="experiments/lowlight_ablation.py", inputs=[tmp_path], match=re.escape(needle))
 
 
 SCRIPTS = sorted(p for d in ("experiments", "data_tools") for p in (ROOT / d).glob("*.py")
                  if "def main(argv" in p.read_text())
+
+
+@pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_every_script_runs_from_the_command_line(script):
+    """`python SCRIPT --help` from another directory: exit 0 and its usage (the scripts' input
+    checks run in process, through their `main(argv)`: the tests above)."""
+    p = subprocess.run([sys.executable, str(script), "--help"], capture_output=True, text=True, timeout=120,
+                       cwd=script.parents[2])
+    assert p.returncode == 0 and p.stdout.startswith("usage: "), p.stderr
+    assert "Traceback" not in p.stderr
 
 
 @pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: f"{p.parent.name}/{p.name}")
