@@ -4,7 +4,8 @@
         --out results/demo_drives24
 
 `--encoder patchproj_lcn` swaps the built-in encoder (features, reward model and policies);
-`--lighting varied` records each outdoor training drive at its own time of day (`DriveConfig.lighting`).
+`--lighting varied` records each outdoor training drive at its own time of day (`DriveConfig.lighting`);
+`--td3bc-alpha 0.1` sets every TD3-BC run's alpha (`PolicyTrainConfig.alpha`).
 Changes only what is asked (every other value is the preset's), records the changes in the run's
 `variant.json` and runs the whole pipeline into `--out` (resumable as `halo-jax benchmark` is: the
 same command again skips the finished stages). For experiments that isolate one difference
@@ -37,6 +38,9 @@ def _variant(p, a):
         p = dataclasses.replace(p, iql=dataclasses.replace(p.iql, steps=a.policy_steps),
                                 td3bc=dataclasses.replace(p.td3bc, steps=a.policy_steps))
         changes.update({"iql.steps": a.policy_steps, "td3bc.steps": a.policy_steps})
+    if a.td3bc_alpha is not None:  # every TD3-BC run: HALO's, HER's and the oracle reward rung's
+        p = dataclasses.replace(p, td3bc=dataclasses.replace(p.td3bc, alpha=a.td3bc_alpha))
+        changes["td3bc.alpha"] = a.td3bc_alpha
     if a.encoder:
         from halo_jax.nn.encoders import PATCHPROJ_ENCODERS
 
@@ -61,6 +65,7 @@ def main(argv=None) -> int:
     ap.add_argument("--expert-drives", type=count, default=None, help="DriveConfig.expert_drives")
     ap.add_argument("--danger-drives", type=count, default=None, help="DriveConfig.danger_drives")
     ap.add_argument("--policy-steps", type=count, default=None, help="the IQL and TD3-BC runs' updates")
+    ap.add_argument("--td3bc-alpha", type=float, default=None, help="the TD3-BC runs' alpha (PolicyTrainConfig.alpha)")
     ap.add_argument("--reward-epochs", type=count, default=None, help="RewardTrainConfig.epochs")
     ap.add_argument("--encoder", default=None, help="a built-in patchproj encoder (halo_jax.nn.encoders), for "
                     "the features, the reward model's and the policies' configs alike")

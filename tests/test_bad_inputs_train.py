@@ -63,6 +63,8 @@ def test_reward_model_size_zero(tmp_path, bad_input, flag, value, low):
     (["--updates-per-call", "-3"], r"--updates-per-call: must be >= 1, got -3"),
     (["--batch-size", "0"], r"--batch-size: must be >= 1, got 0"),
     (["--eval-every", "150"], r"--eval-every: must be a positive multiple of --updates-per-call \(100\)"),
+    (["--algo", "td3bc", "--alpha", "0"], r"--alpha: must be a positive number, got 0"),
+    (["--algo", "td3bc", "--alpha", "nan"], r"--alpha: must be a positive number, got nan"),
 ])
 def test_policy_loop_flags(tmp_path, bad_input, argv, match):
     out = tmp_path / "out"

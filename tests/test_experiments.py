@@ -27,6 +27,7 @@ def test_preset_variant_bad_input_is_one_line_exit_2(tmp_path, bad_input):
                          (["--encoder", "dinov2_vits14", "--out", tmp_path / "o"], "--encoder"),
                          (["--policy-steps", "7", "--out", tmp_path / "o"], "--steps"),
                          (["--lighting", "dusk", "--out", tmp_path / "o"], "--lighting"),
+                         (["--td3bc-alpha", "-1", "--out", tmp_path / "o"], "--alpha"),
                          (["--out", afile], str(afile))):
         bad_input.check(args, script="experiments/preset_variant.py", inputs=[afile], outputs=[tmp_path / "o"],
                         match=re.escape(needle))

@@ -50,6 +50,39 @@ def test_actor_schedules():
         IQLConfig(restart_steps=0)
 
 
+def test_td3bc_alpha_reaches_the_agent_and_bad_values_are_refused():
+    """`PolicyTrainConfig.alpha` is the TD3-BC agent's traced alpha, and the actor step weighs the
+    Q term by alpha / mean|Q| (here checked against the loss by hand); IQL and BC ignore it."""
+    from halo_jax.errors import InputError
+    from halo_jax.rl.td3bc import td3bc_actor_loss
+    from halo_jax.rl.train import PolicyTrainConfig, default_policy_hparams
+
+    def alpha(**kw):
+        return float(default_policy_hparams(PolicyTrainConfig(algo="td3bc", steps=100, **kw))["alpha"])
+
+    assert alpha() == 2.5 and alpha(alpha=0.1) == pytest.approx(0.1)
+    assert "alpha" not in default_policy_hparams(PolicyTrainConfig(algo="iql", steps=100, alpha=0.1))
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(InputError, match="--alpha: must be a positive number"):
+            PolicyTrainConfig(algo="td3bc", alpha=bad)
+    nets = Networks(POOLED)
+    agent = init_td3bc(jax.random.key(0), TD3BCConfig(alpha=0.1), nets)
+    b = dummy_batch(POOLED, 4)
+    for a in (0.1, 2.5):
+        loss, info = td3bc_actor_loss(agent.actor, agent.critic, nets, b, a)
+        q = np.asarray(_q1(agent, nets, b))
+        lam = float(info["actor/lambda"])
+        assert lam * float(np.mean(np.abs(q))) == pytest.approx(a, rel=1e-5)
+        assert float(loss) == pytest.approx(-lam * float(np.mean(q)) + float(info["actor/bc_mse"]), rel=1e-5)
+
+
+def _q1(agent, nets, b):
+    """The first critic's Q of the actor's own actions (what the TD3-BC actor step weighs)."""
+    pi, _ = nets.policy.apply(agent.actor, b.features, b.goal)
+    q1 = jax.tree.map(lambda x: x[0], agent.critic)
+    return nets.q.apply(q1, b.features, b.goal, pi[:, None, :])[:, 0]
+
+
 def test_iql_update_reports_the_scheduled_actor_lr():
     nets = Networks(POOLED)
     cfg = IQLConfig(max_steps=8, schedule="warm_restarts", restart_steps=4)

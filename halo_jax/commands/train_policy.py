@@ -23,6 +23,8 @@ def register(sub) -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--micro-batch", type=int, default=None, metavar="N",
                    help="frames per chunk of the critics' gradient (default: sized for the CPU; 0 = whole batch)")
+    p.add_argument("--alpha", type=float, default=2.5,
+                   help="TD3-BC's weight of the Q term, lambda = alpha / mean|Q| (default: CORL's 2.5)")
     p.add_argument("--grid-augmentation", action="store_true", help="Q loss over all 25 grid actions per frame")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
@@ -45,7 +47,7 @@ def run(args) -> int:
     config = PolicyTrainConfig(algo=args.algo, steps=args.steps, batch_size=args.batch_size,
                          updates_per_call=args.updates_per_call, seeds=tuple(args.seeds),
                          eval_every=args.eval_every, checkpoint_every=args.checkpoint_every,
-                         micro_batch=args.micro_batch)
+                         micro_batch=args.micro_batch, alpha=args.alpha)
     from halo_jax.rl.api import train_policy_run
 
     out = train_policy_run(args.episodes, args.out, config, reward=args.reward, reward_bundle=args.reward_bundle,

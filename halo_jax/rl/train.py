@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import Any, Callable, NamedTuple
 
 import flax.struct as struct
@@ -64,6 +65,10 @@ class PolicyTrainConfig:
       actor_schedule: the IQL actor's learning-rate schedule, passed to `IQLConfig.schedule`:
         'cosine' (CORL), 'warm_restarts' (the paper appendix's CosineAnnealingWarmRestarts) or
         'constant'. TD3-BC keeps its constant rate, BC its cosine decay.
+      alpha: TD3-BC's weight of the Q term, lambda = alpha / mean|Q|, passed to
+        `TD3BCConfig.alpha` (CORL: 2.5, the presets'; IQL and BC do not read it). On our small
+        returns 2.5 lets the actor leave the recorded actions (docs/benchmark.md, "Why TD3-BC
+        does not drive").
     """
 
     algo: str = "iql"
@@ -77,6 +82,7 @@ class PolicyTrainConfig:
     val_max: int = 2048
     micro_batch: int | None = None
     actor_schedule: str = "cosine"
+    alpha: float = 2.5
 
     def __post_init__(self):
         object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
@@ -95,6 +101,8 @@ class PolicyTrainConfig:
             raise InputError("--seeds: give at least one seed")
         if self.micro_batch is not None and self.micro_batch < 0:
             raise InputError(f"--micro-batch: must be >= 0 (0 = the whole batch), got {self.micro_batch}")
+        if not (math.isfinite(self.alpha) and self.alpha > 0):
+            raise InputError(f"--alpha: must be a positive number, got {self.alpha}")
         if self.actor_schedule not in ACTOR_SCHEDULES:
             raise InputError(f"--actor-schedule: expected one of {', '.join(ACTOR_SCHEDULES)}, "
                              f"got {self.actor_schedule!r}")
@@ -179,7 +187,7 @@ def _algo_config(config: PolicyTrainConfig, algo_config):
         return IQLConfig(max_steps=config.steps, micro_batch=config.micro_batch, schedule=config.actor_schedule)
     if config.algo == "bc":
         return BCConfig(max_steps=config.steps)
-    return TD3BCConfig(micro_batch=config.micro_batch)
+    return TD3BCConfig(micro_batch=config.micro_batch, alpha=config.alpha)
 
 
 def default_policy_hparams(config: PolicyTrainConfig, algo_config=None) -> dict:
