@@ -94,20 +94,15 @@ class BadInputChecker:
               timeout=120, script: str | None = None) -> str:
         argv = [str(a) for a in argv]
         before = {str(p): tree_digest(p) for p in (*inputs, *outputs)}
-        if script is not None:
-            main = load_repo_script(script).main
-            self.capsys.readouterr()
-            try:
-                code = main(argv)
-            except SystemExit as e:  # argparse errors
-                code = e.code
-            err = self.capsys.readouterr().err
-        elif subprocess_run:
+        if subprocess_run:
             r = subprocess.run([sys.executable, "-m", "halo_jax.cli", *argv], capture_output=True,
                                text=True, cwd=cwd, timeout=timeout)
             code, err = r.returncode, r.stderr
         else:
-            from halo_jax.cli import main
+            if script is not None:
+                main = load_repo_script(script).main
+            else:
+                from halo_jax.cli import main
             self.capsys.readouterr()
             try:
                 code = main(argv)
