@@ -66,9 +66,12 @@ def test_td3bc_alpha_reaches_the_agent_and_bad_values_are_refused():
         with pytest.raises(InputError, match="--alpha: must be a positive number"):
             PolicyTrainConfig(algo="td3bc", alpha=bad)
     nets = Networks(POOLED)
-    agent = init_td3bc(jax.random.key(0), TD3BCConfig(alpha=0.1), nets)
+    cfg = PolicyTrainConfig(algo="td3bc", steps=100, alpha=0.1)
+    agent = init_td3bc(jax.random.key(0), TD3BCConfig(), nets, hparams=default_policy_hparams(cfg))
+    assert float(agent.hparams["alpha"]) == pytest.approx(0.1)  # what td3bc_update weighs the actor step by
     b = dummy_batch(POOLED, 4)
-    for a in (0.1, 2.5):
+    for a in (agent.hparams["alpha"], 2.5):
+        a = float(a)
         loss, info = td3bc_actor_loss(agent.actor, agent.critic, nets, b, a)
         q = np.asarray(_q1(agent, nets, b))
         lam = float(info["actor/lambda"])
