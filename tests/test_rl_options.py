@@ -61,6 +61,9 @@ def test_td3bc_alpha_reaches_the_agent_and_bad_values_are_refused():
         return float(default_policy_hparams(PolicyTrainConfig(algo="td3bc", steps=100, **kw))["alpha"])
 
     assert alpha() == 2.5 and alpha(alpha=0.1) == pytest.approx(0.1)
+    from halo_jax.cli import build_parser  # train-policy's default, a literal so its parser imports no jax
+
+    assert build_parser().parse_args(["train-policy", "ep", "--out", "o"]).alpha == PolicyTrainConfig.alpha
     assert "alpha" not in default_policy_hparams(PolicyTrainConfig(algo="iql", steps=100, alpha=0.1))
     for bad in (0.0, -1.0, float("nan"), float("inf")):
         with pytest.raises(InputError, match="--alpha: must be a positive number"):

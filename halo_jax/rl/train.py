@@ -82,7 +82,7 @@ class PolicyTrainConfig:
     val_max: int = 2048
     micro_batch: int | None = None
     actor_schedule: str = "cosine"
-    alpha: float = 2.5
+    alpha: float = TD3BCConfig.alpha
 
     def __post_init__(self):
         object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
