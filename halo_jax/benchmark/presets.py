@@ -316,6 +316,12 @@ def _model(image_px: int, encoder: str, *, feature_dim: int = 384, **kw) -> Rewa
                              **kw)
 
 
+# TD3-BC's alpha in the demo and standard presets (ours; the paper preset keeps CORL's 2.5). At 2.5
+# and our small returns lambda = alpha / mean|Q| outweighs the BC term and the actor leaves the data
+# (0 % in every scenario, every reward); at 0.1 it drives (docs/benchmark.md, "Why TD3-BC does not drive").
+TD3BC_ALPHA = 0.1
+
+
 def _jackal_scale() -> ActionScale:
     return ActionScale.from_robot(RobotConfig.jackal())
 
@@ -378,7 +384,7 @@ def _demo() -> BenchmarkPreset:
         transitions=TransitionConfig(robot="jackal", seed=0),
         networks=NetworkConfig(trunk=trunk, hidden=(256, 256), action_scale=_jackal_scale(), critic="pooled"),
         iql=PolicyTrainConfig(algo="iql", **loop),
-        td3bc=PolicyTrainConfig(algo="td3bc", **loop),
+        td3bc=PolicyTrainConfig(algo="td3bc", alpha=TD3BC_ALPHA, **loop),
         dwa=DWAConfig(),
         # Five trials per seed and scenario, one in each layout: S = 3 gives 15 trials per cell
         # on the Husky (headline); the same-robot (Jackal) table drives the first seed only, so
@@ -403,7 +409,7 @@ def _standard() -> BenchmarkPreset:
         # two reward stages 21 of the run's 63.5 min, for a mean validation top-1 of 0.608 against
         # 0.601 after 12 (the same five seeds and drives; docs/benchmark.md).
         iql=PolicyTrainConfig(algo="iql", **loop),
-        td3bc=PolicyTrainConfig(algo="td3bc", **loop),
+        td3bc=PolicyTrainConfig(algo="td3bc", alpha=TD3BC_ALPHA, **loop),
         eval=dataclasses.replace(demo.eval, trials=10, other_robot_seeds=None),
     )
 
