@@ -109,6 +109,7 @@ def test_trial_worlds_are_seeded_and_randomised():
     assert not np.allclose(np.asarray(a.ped_pos[0]), np.asarray(a.ped_pos[2]))
 
 
+
 def test_trial_metrics_against_hand_values():
     t = np.linspace(0.0, 1.0, 11)
     expert = np.stack([10 * t, 0 * t], -1)[None]                     # 10 m straight
@@ -191,6 +192,54 @@ def test_summarise_over_seeds():
     assert 0.0 <= c.success_ci[0] <= 75.0 <= c.success_ci[1] <= 100.0
     assert c.norm_length_ci[0] <= 2.0 <= c.norm_length_ci[1]
 
+
+
+def test_records_say_what_each_trial_hit_unseeded_and_per_seed():
+    """A robot driving straight at 1 m/s into an opaque box, a glass pane, a standing pedestrian,
+    past nothing (the time limit) and onto its goal: each trial's record names how it ended, for
+    one policy (`run_method`) and for every seed of a seeded one (`run_seeds`; seed 1 stands still,
+    so all its trials reach the time limit)."""
+    from halo_jax.robots import RobotConfig
+    from halo_jax.sim import families as F
+    from halo_jax.sim import world as W
+    from halo_jax.sim.dynamics import PedestrianConfig
+    from halo_jax.sim.loop import SimConfig
+
+    robot = RobotConfig.jackal()
+
+    def world(build, goal=(30.0, 5.0)):
+        b = F.WorldBuilder(W.WorldShape(raster_hw=(40, 40), cell_m=0.5, max_boxes=2, max_cylinders=1,
+                                        max_pedestrians=1), np.random.default_rng(0), background=W.SIDEWALK)
+        build(b)
+        return b.build(start=(2.0, 5.0, 0.0), goal=goal, family="sidewalk")
+
+    worlds = W.stack_worlds([
+        world(lambda b: b.box(4.0, 5.0, 0.5, 1.0, 1.0, (1, 1, 1))),
+        world(lambda b: b.box(4.0, 5.0, 0.5, 1.0, 1.0, (1, 1, 1), glass=True)),
+        world(lambda b: b.ped(5.0, 5.0, 0.0, 0.0)),  # 2.5 m from the start or more: kept
+        world(lambda b: None),
+        world(lambda b: None, goal=(3.5, 5.0)),
+    ])
+    # The pedestrian does not step aside (no repulsion), so the robot reaches it.
+    cfg = SimConfig(robot=robot, camera=None, max_steps=60, pedestrians=PedestrianConfig(strength=0.0))
+    key = jax.random.key(0)
+    rec = E.run_method(lambda obs, c: (jnp.stack([1.0, 0.0]), c), worlds, jnp.zeros(5), key, cfg)
+    expected = ["obstacle", "glass", "pedestrian", "time_limit", "reached"]
+    assert [E.OUTCOMES[k] for k in E.trial_outcomes(rec)] == expected
+    assert list(rec["hit"]) == [1, 2, 3, 0, 0] and list(rec["collided"]) == [True, True, True, False, False]
+
+    factory = lambda speed: (lambda obs, c: (jnp.stack([speed, 0.0]), c))  # noqa: E731
+    recs = E.seed_records(*E.run_seeds(factory, jnp.asarray([1.0, 0.0]), worlds, key, cfg), cfg)
+    assert [E.OUTCOMES[k] for k in E.trial_outcomes(recs[0])] == expected
+    assert [E.OUTCOMES[k] for k in E.trial_outcomes(recs[1])] == ["time_limit"] * 5
+    # Pooled over both seeds, scenario-major (here: one "scenario" of 5 trials, then by hand).
+    shares = E.outcome_shares(recs, ("all",), 5)["all"]
+    assert shares == {"reached": 10.0, "obstacle": 10.0, "glass": 10.0, "pedestrian": 10.0, "time_limit": 60.0}
+    two = E.outcome_shares([rec], ("first", "rest"), 2)
+    assert two["first"] == {"reached": 0.0, "obstacle": 50.0, "glass": 50.0, "pedestrian": 0.0, "time_limit": 0.0}
+    bad = dict(rec, hit=np.zeros(5, np.int8))
+    with pytest.raises(ValueError, match="hit"):
+        E.trial_outcomes(bad)
 
 def test_reward_stage_runs_both_stages_when_the_preset_says_so(tmp_path, train_data):
     """A tiny two-stage reward stage on two synthetic answered episodes: stage 1, the restart
@@ -419,6 +468,39 @@ def test_headline_is_the_husky_with_the_jackal_table_beside_it(tiny_run):
     assert rows and all(r["frechet_cont_m"] != "" and float(r["frechet_cont_low"]) <= float(r["frechet_cont_m"])
                         <= float(r["frechet_cont_high"]) for r in rows)
 
+
+
+def test_outcomes_of_every_row_on_every_robot(tiny_run):
+    """results.json's outcomes are the trials.npz records' (recomputed here from reached, collided
+    and hit), sum to 100 % per cell, agree with the table's success; ladder.md and one figure per
+    robot show them."""
+    from PIL import Image
+
+    out, _, _ = tiny_run
+    res = json.loads((out / "eval" / "results.json").read_text())
+    trials, scenarios = res["trials"], res["scenarios"]
+    for robot, name in (("husky", "trials.npz"), ("jackal", "trials_jackal.npz")):
+        shares = res["outcomes"][robot]
+        assert set(shares) == set(res["methods"])
+        with np.load(out / "eval" / name) as z:
+            for m in res["methods"]:
+                reached, collided, hit = z[f"{m}/reached"], z[f"{m}/collided"], z[f"{m}/hit"]
+                assert np.array_equal(hit != 0, collided) and set(np.unique(hit)) <= {0, 1, 2, 3}
+                for i, scen in enumerate(scenarios):
+                    sl = slice(i * trials, (i + 1) * trials)
+                    r, c, h = reached[:, sl], collided[:, sl], hit[:, sl]
+                    by_hand = {"reached": r.mean(), "obstacle": (h == 1).mean(), "glass": (h == 2).mean(),
+                               "pedestrian": (h == 3).mean(), "time_limit": (~r & ~c).mean()}
+                    assert shares[m][scen] == pytest.approx({k: 100 * v for k, v in by_hand.items()}), (m, scen)
+                    assert sum(shares[m][scen].values()) == pytest.approx(100.0)
+                    if m != "expert":
+                        key = SCENARIOS[i]
+                        assert shares[m][scen]["reached"] == pytest.approx(res["tables"][robot][key][m]["success"])
+        with Image.open(out / "plots" / f"outcomes_{robot}.png") as im:
+            assert im.format == "PNG" and im.width >= 800 and im.height >= 300
+    ladder = (out / "ladder.md").read_text()
+    assert ladder.count("### Driven by the ") == 2 and "| Scenario | Row | reached | obstacle | glass |" in ladder
+    assert "Expert (privileged, the reference)" in ladder
 
 def test_learned_methods_use_their_bundles(tiny_run):
     """The HALO rows come from the trained reward: its bundle scores actions differently per frame."""

@@ -8,8 +8,8 @@ from halo_jax.geometry import CameraConfig
 from halo_jax.robots import RobotConfig
 from halo_jax.sim import families as F
 from halo_jax.sim import world as W
-from halo_jax.sim.dynamics import (RobotState, footprint_clearance, in_collision, initial_robot_state, step_pedestrians,
-                                   step_robot)
+from halo_jax.sim.dynamics import (HIT_KINDS, RobotState, collision_kind, footprint_clearance, in_collision,
+                                   initial_robot_state, step_pedestrians, step_robot)
 from halo_jax.sim.loop import SimConfig, SimState, goal_in_robot_frame, make_episode, observe
 from halo_jax.viz.sim import save_episode_gif, save_map_png
 
@@ -52,6 +52,39 @@ def test_footprint_collision_against_boxes_circles_and_pedestrians():
     r = float(wp.ped_radius[0])
     assert bool(in_collision(jnp.asarray([5.0 - r - half_len + 0.01, 5.0, 0.0]), wp, ROBOT))
     assert not bool(in_collision(jnp.asarray([5.0 - r - half_len + 0.01, 5.0, 0.0]), wp, ROBOT, pedestrians=False))
+
+
+
+def test_collision_kind_names_what_the_footprint_touches():
+    """Opaque box, cylinder, glass pane and pedestrian, each touched alone at a hand-computed pose
+    (the robot's front 0.01 m into it); nothing touched is 'none' exactly where in_collision is
+    False; with two touched the deeper one is named."""
+    half_len, half_w = 0.5 * ROBOT.length_m, 0.5 * ROBOT.width_m
+
+    def build(b):
+        b.box(4.0, 5.0, 0.5, 0.5, 1.0, (1, 1, 1))              # opaque, faces x = 3.5
+        b.box(4.0, 9.0, 0.5, 0.5, 1.0, (1, 1, 1), glass=True)  # glass, faces x = 3.5
+        b.cyl(8.0, 2.0, 0.3, 1.0, (1, 1, 1))                   # faces x = 7.7 at y = 2
+        b.ped(8.0, 7.0, 0.0, 0.0)
+    w = _empty(build)
+    r = float(w.ped_radius[0])
+    kind = lambda x, y: HIT_KINDS[int(collision_kind(jnp.asarray([x, y, 0.0]), w, ROBOT))]  # noqa: E731
+    front = lambda face: face - half_len + 0.01  # noqa: E731
+    assert kind(front(3.5), 5.0) == "obstacle"
+    assert kind(front(3.5), 9.0) == "glass"
+    assert kind(front(7.7), 2.0) == "obstacle"
+    assert kind(front(8.0 - r), 7.0) == "pedestrian"
+    for x, y in ((front(3.5) - 0.02, 5.0), (front(3.5) - 0.02, 9.0), (2.0, 7.0)):
+        assert kind(x, y) == "none" and not bool(in_collision(jnp.asarray([x, y, 0.0]), w, ROBOT))
+    # Between an opaque box (top face y = 5.5) and a glass pane whose face is 0.04 m less than the
+    # robot's width above it: the robot touches both, a + g = 0.04 m deep; the deeper is named.
+    gap = 2 * half_w - 0.04
+    both = _empty(lambda b: (b.box(4.0, 5.0, 0.5, 0.5, 1.0, (1, 1, 1)),
+                             b.box(4.0, 5.5 + gap + 0.5, 0.5, 0.5, 1.0, (1, 1, 1), glass=True)))
+    for a, expected in ((0.01, "glass"), (0.03, "obstacle")):
+        pose = jnp.asarray([4.0, 5.5 - a + half_w, 0.0])
+        np.testing.assert_allclose(float(footprint_clearance(pose, both, ROBOT)), -max(a, 0.04 - a), atol=1e-5)
+        assert HIT_KINDS[int(collision_kind(pose, both, ROBOT))] == expected
 
 
 def test_pedestrian_walking_at_a_standing_robot_never_touches_it():

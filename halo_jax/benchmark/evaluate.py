@@ -37,7 +37,8 @@ Metrics per trial: success (goal reached without collision within the time limit
 normalised trajectory length L / L_expert, the discrete Frechet distance to the expert's path
 and the continuous one (the paper's definition, to within a proven bound:
 `halo_jax.metrics.continuous_frechet_bounded`); the table reports the success rate and the
-means over all trials.
+means over all trials. How each trial ends (`OUTCOMES`: the goal, what it hit, or the time
+limit; `trial_outcomes`, `outcome_shares`) says where a method that fails loses its trials.
 """
 
 from __future__ import annotations
@@ -54,7 +55,8 @@ from halo_jax.robots import RobotConfig
 
 __all__ = ["trial_worlds", "evaluation_worlds", "robot_cameras", "simplified_paths", "sim_config", "make_policy",
            "run_method", "trial_record", "trial_metrics", "learned_policy_factory", "halo_dwa_factory",
-           "oracle_dwa_policy", "oracle_dwa_carries", "run_seeds", "seed_records", "summarise", "polar_goal", "EvalResult"]
+           "oracle_dwa_policy", "oracle_dwa_carries", "run_seeds", "seed_records", "summarise", "polar_goal", "EvalResult",
+           "final_hits", "OUTCOMES", "trial_outcomes", "outcome_shares"]
 
 
 def _robots(robot) -> tuple[RobotConfig, ...]:
@@ -302,9 +304,10 @@ def seed_records(final, trace, config) -> list[dict]:
     """Per-seed host records (`trial_record`) of `run_seeds`' output."""
     # Only what a record reads, to the host once, then sliced in NumPy: slicing device arrays
     # dispatches one small program per array per seed.
-    pose, last, steps, reached, collided = jax.device_get(
-        (trace.pose, final.robot.pose, final.step, final.reached, final.collided))
-    return [_record(pose[i], last[i], steps[i], reached[i], collided[i], config.dt) for i in range(steps.shape[0])]
+    pose, last, steps, reached, collided, hit = jax.device_get(
+        (trace.pose, final.robot.pose, final.step, final.reached, final.collided, final_hits(final, config.robot)))
+    return [_record(pose[i], last[i], steps[i], reached[i], collided[i], hit[i], config.dt)
+            for i in range(steps.shape[0])]
 
 
 def run_method(policy: Callable, worlds, carries, key, config):
@@ -322,13 +325,56 @@ def run_method(policy: Callable, worlds, carries, key, config):
 def trial_record(final, trace, config) -> dict:
     """Host arrays of a batch of finished trials (see `run_method`)."""
     return _record(np.asarray(trace.pose), np.asarray(final.robot.pose), np.asarray(final.step),
-                   np.asarray(final.reached), np.asarray(final.collided), config.dt)
+                   np.asarray(final.reached), np.asarray(final.collided), np.asarray(final_hits(final, config.robot)),
+                   config.dt)
 
 
-def _record(poses, last_pose, steps, reached, collided, dt: float) -> dict:
+@functools.partial(jax.jit, static_argnums=1)
+def _hits(final, robot):
+    from halo_jax.sim.dynamics import collision_kind
+
+    lead = final.step.shape
+    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[len(lead):]), (final.robot.pose, final.world))
+    kind = jax.vmap(lambda pose, world: collision_kind(pose, world, robot))(*flat)
+    return jnp.where(final.collided.reshape(-1), kind, 0).reshape(lead)
+
+
+def final_hits(final, robot) -> jnp.ndarray:
+    """What each finished trial hit (`halo_jax.sim.dynamics.HIT_KINDS` codes, 0 where it did not
+    collide), from its final state: a trial's state freezes at the step that ends it, so the
+    final pose and pedestrian positions are the collision's. Any leading shape ((N,) or (S, N))."""
+    return _hits(final, robot)
+
+
+#: How a trial ends: the goal reached without a collision, a collision with an opaque obstacle,
+#: a glass pane or a pedestrian (`halo_jax.sim.dynamics.HIT_KINDS`), or the time limit.
+OUTCOMES = ("reached", "obstacle", "glass", "pedestrian", "time_limit")
+
+
+def trial_outcomes(record: dict) -> np.ndarray:
+    """Index into `OUTCOMES` of each trial of a record (`trial_record`; any leading shape)."""
+    reached, collided = np.asarray(record["reached"], bool), np.asarray(record["collided"], bool)
+    hit = np.asarray(record["hit"], np.int64)
+    if np.any(collided & (hit == 0)) or np.any(~collided & (hit != 0)):
+        raise ValueError("record: 'hit' disagrees with 'collided'")
+    return np.where(reached, 0, np.where(collided, hit, len(OUTCOMES) - 1))
+
+
+def outcome_shares(records: list[dict], scenarios, trials: int) -> dict:
+    """{scenario: {outcome: % of the scenario's trials}} pooled over the records (one per seed);
+    the trials are scenario-major, `trials` per scenario, as the evaluation lays them out."""
+    codes = np.stack([trial_outcomes(r) for r in records])  # (seeds, scenarios * trials)
+    out = {}
+    for i, scen in enumerate(scenarios):
+        c = codes[:, i * trials:(i + 1) * trials].ravel()
+        out[scen] = {name: float(100.0 * np.mean(c == k)) for k, name in enumerate(OUTCOMES)}
+    return out
+
+
+def _record(poses, last_pose, steps, reached, collided, hit, dt: float) -> dict:
     path = np.concatenate([poses[:, :, :2], last_pose[:, None, :2]], axis=1)
     return {"path": np.asarray(path, np.float32), "reached": reached, "collided": collided, "steps": steps,
-            "time_s": steps.astype(np.float64) * dt}
+            "hit": np.asarray(hit, np.int8), "time_s": steps.astype(np.float64) * dt}
 
 
 @jax.jit

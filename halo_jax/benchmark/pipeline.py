@@ -727,7 +727,7 @@ def stage_evaluate(ctx: BenchmarkContext) -> dict:
         for r in robots:
             arrays = {}
             for m in methods:
-                for k in ("path", "reached", "collided", "steps"):
+                for k in ("path", "reached", "collided", "steps", "hit"):
                     arrays[f"{m}/{k}"] = np.stack([x[k] for x in per_robot[r]["runs"][m]])  # (seeds, trials, ...)
                 for k, v in metrics_by[r][m].items():
                     arrays[f"{m}/metric/{k}"] = v
@@ -748,7 +748,10 @@ def stage_evaluate(ctx: BenchmarkContext) -> dict:
             "expert_success_pct_by_robot": {r: expert_pct(r) for r in robots},
             "wall_s": {m: per_robot[head]["runs"][m][0]["wall_s"] for m in methods},
             "wall_s_by_robot": {r: {m: per_robot[r]["runs"][m][0]["wall_s"] for m in methods} for r in robots},
-            "frechet_cont_wall_s": cont_wall})
+            "frechet_cont_wall_s": cont_wall,
+            # How the trials end (% of each cell's trials, every seed pooled; `evaluate.OUTCOMES`).
+            "outcomes": {r: {m: E.outcome_shares(per_robot[r]["runs"][m], ev.scenarios, ev.trials) for m in methods}
+                         for r in robots}})
     return {"trials": n, "seeds": list(seeds), "methods": list(methods), "robots": list(robots),
             "wall_s": {r: {m: round(per_robot[r]["runs"][m][0]["wall_s"], 2) for m in methods} for r in robots},
             "frechet_cont_wall_s": {r: round(v, 2) for r, v in cont_wall.items()}}

@@ -14,7 +14,8 @@ This module picks what to show and reads the run's files; the figures are drawn 
                                privileged features' reward models: reward_privileged_seed<s>.png)
     ladder.md                  the diagnostic ladder: what each row reads, its reward model's train /
                                validation top-1 and Kendall tau (the learned features' and the
-                               privileged features'), its curves
+                               privileged features'), its curves; how every row's trials end
+    plots/outcomes_<robot>.png how each method's trials end per scenario (goal, what it hit, time limit)
     bundles/                   reward_seed<s>.msgpack and <method>_seed<s>.msgpack per seed
                                (reward.msgpack, <method>.msgpack: the first seed's)
     manifest.json              configs, seeds, versions, wall time per stage (the pipeline)
@@ -224,6 +225,56 @@ def ladder_text(run: Path, res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _scenario_titles(res: dict) -> dict:
+    from halo_jax.benchmark.table import SCENARIO_TITLES, SCENARIOS
+
+    return {name: SCENARIO_TITLES[key] for name, key in zip(res["scenarios"], SCENARIOS)}
+
+
+def outcomes_text(res: dict) -> str:
+    """Markdown: per evaluation robot and scenario, how each row's trials end (% of its trials,
+    every seed pooled); '' for a run whose results predate the outcomes."""
+    from halo_jax.benchmark.evaluate import OUTCOMES
+    from halo_jax.benchmark.table import ALL_TITLES
+
+    outcomes = res.get("outcomes")
+    if not outcomes:
+        return ""
+    titles = _scenario_titles(res)
+    lines = ["## How the trials end", "",
+             "% of each row's trials (every seed pooled): the goal reached without a collision, a "
+             "collision with an opaque obstacle (boxes, walls, cylinders), a glass pane or a "
+             "pedestrian, or the time limit. Figures: plots/outcomes_<robot>.png.", ""]
+    for robot, per_method in outcomes.items():
+        lines += [f"### Driven by the {robot}", "",
+                  "| Scenario | Row | " + " | ".join(o.replace("_", " ") for o in OUTCOMES) + " |",
+                  "|" + "---|" * (len(OUTCOMES) + 2)]
+        for scen in res["scenarios"]:
+            first = True
+            for m in res["methods"]:
+                if m not in per_method:
+                    continue
+                cells = " | ".join(f"{per_method[m][scen][o]:.0f}" for o in OUTCOMES)
+                name = "Expert (privileged, the reference)" if m == "expert" else ALL_TITLES.get(m, m)
+                lines.append(f"| {titles[scen] if first else ''} | {name} | {cells} |")
+                first = False
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _outcome_plots(run: Path, res: dict) -> list[str]:
+    from halo_jax.viz.report import save_outcome_bars
+
+    written = []
+    for robot, per_method in (res.get("outcomes") or {}).items():
+        path = save_outcome_bars(run / "plots" / f"outcomes_{robot}.png", per_method, res["scenarios"],
+                                 res["methods"], labels={**_LABELS, "expert": "Expert (privileged)"},
+                                 titles=_scenario_titles(res),
+                                 suptitle=f"How the trials end, driven by the {robot.capitalize()}")
+        written.append(str(path.relative_to(run)))
+    return written
+
+
 def summary_text(run: Path, table: dict, manifest: dict | None, *, train_robot: str = "jackal") -> str:
     """The lines printed at the end of a benchmark run. `table`: one robot's table, or
     {robot: table} for every evaluation robot (headline first)."""
@@ -250,7 +301,9 @@ def summary_text(run: Path, table: dict, manifest: dict | None, *, train_robot: 
               f"  trajectories: {run}/plots/trajectories_*.png (first trial), trials_*.png (all trials)",
               f"  actions:      {run}/plots/actions.png (the four policies' actions on five training frames)",
               f"  reward:       {run}/heatmaps/*.png (HALO reward on frames), curves in {run}/curves/",
-              f"  diagnostics:  {run}/ladder.md (what each row reads, reward-model metrics, curves)",
+              f"  diagnostics:  {run}/ladder.md (what each row reads, reward-model metrics, curves, "
+              "how the trials end)",
+              f"  outcomes:     {run}/plots/outcomes_*.png (goal, what each method hit, or the time limit)",
               f"  bundles:      {run}/bundles/ (reward and policy bundles, one per seed)",
               f"  provenance:   {run}/manifest.json (configs, seeds, versions, wall time per stage)"]
     return "\n".join(lines)
@@ -289,8 +342,10 @@ def write_report(ctx) -> dict:
     out["heatmaps"] = _heatmaps(run, run / "heatmaps", preset, preset.heatmap_frames)
     out["curves"] = _curves(run, run / "curves")
     out["actions"] = _actions_figure(run)
+    out["plots"] += _outcome_plots(run, res)
     ladder = ladder_text(run, res)
-    atomic_write_bytes(run / "ladder.md", ladder.encode())
+    outcomes = outcomes_text(res)
+    atomic_write_bytes(run / "ladder.md", (ladder + ("\n" + outcomes if outcomes else "")).encode())
     out["ladder"] = "ladder.md"
     out["bundles"] = sorted(str(p.relative_to(run)) for p in (run / "bundles").glob("*.msgpack"))
     manifest = None

@@ -23,7 +23,7 @@ from halo_jax.robots import RobotConfig
 
 __all__ = [
     "RobotState", "PedestrianConfig", "initial_robot_state", "step_robot", "footprint_clearance",
-    "in_collision", "step_pedestrians",
+    "in_collision", "HIT_KINDS", "collision_kind", "step_pedestrians",
 ]
 
 
@@ -126,6 +126,26 @@ def footprint_clearance(pose, world, robot: RobotConfig, *, pedestrians: bool = 
 def in_collision(pose, world, robot: RobotConfig, *, margin_m: float = 0.0, pedestrians: bool = True, ped_pos=None):
     """True where the footprint (inflated by margin_m) touches an obstacle or pedestrian."""
     return footprint_clearance(pose, world, robot, pedestrians=pedestrians, ped_pos=ped_pos) <= margin_m
+
+
+#: What a footprint touches (`collision_kind`'s codes, in this order).
+HIT_KINDS = ("none", "obstacle", "glass", "pedestrian")
+
+
+def collision_kind(pose, world, robot: RobotConfig):
+    """() int32 index into `HIT_KINDS` of what the footprint at `pose` touches: 0 nothing (every
+    gap > 0, as `in_collision` is False), else the kind of the deepest touching thing: 1 an opaque
+    box or a cylinder, 2 a glass box, 3 a pedestrian (at the world's current positions)."""
+    half_r = jnp.asarray([0.5 * robot.length_m, 0.5 * robot.width_m], jnp.float32)
+    box_gap = _rect_box_gap(pose, half_r, world.box_center, world.box_half, world.box_yaw)
+    gb = jnp.where(world.box_valid, box_gap, jnp.inf)
+    gc = jnp.where(world.cyl_valid, _rect_circle_gap(pose, half_r, world.cyl_center, world.cyl_radius), jnp.inf)
+    gp = jnp.where(world.ped_valid, _rect_circle_gap(pose, half_r, world.ped_pos, world.ped_radius), jnp.inf)
+    gaps = jnp.stack([
+        jnp.minimum(jnp.min(jnp.where(world.box_glass, jnp.inf, gb), initial=jnp.inf), jnp.min(gc, initial=jnp.inf)),
+        jnp.min(jnp.where(world.box_glass, gb, jnp.inf), initial=jnp.inf),
+        jnp.min(gp, initial=jnp.inf)])
+    return jnp.where(jnp.min(gaps) <= 0.0, jnp.argmin(gaps).astype(jnp.int32) + 1, jnp.int32(0))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -12,7 +12,7 @@ import numpy as np
 
 from halo_jax.io import save_figure
 
-__all__ = ["save_trajectory_plots", "save_reward_heatmap"]
+__all__ = ["save_trajectory_plots", "save_reward_heatmap", "save_outcome_bars", "OUTCOME_COLOURS"]
 
 
 def _plt():
@@ -168,3 +168,47 @@ def save_reward_heatmap(path: Path, image, actions, camera, rewards, grid_shape:
     a1.set_title("HALO reward of the 5x5 grid (centre = reference)", fontsize=8)
     fig.colorbar(im, ax=a1, fraction=0.046)
     _save_fig(fig, path)
+
+
+#: Colours of the outcomes (`halo_jax.benchmark.evaluate.OUTCOMES`), in that order.
+OUTCOME_COLOURS = {"reached": "#2a9d4b", "obstacle": "#6c6c6c", "glass": "#5fb3d9", "pedestrian": "#e07b28",
+                   "time_limit": "#9b6fc4"}
+
+
+def save_outcome_bars(path: Path, shares: dict, scenarios, methods, *, labels: dict | None = None,
+                      titles: dict | None = None, suptitle: str = "") -> Path:
+    """One panel per scenario: a bar per method split by how its trials end.
+
+    Args:
+      shares: {method: {scenario: {outcome: % of trials}}} (`evaluate.outcome_shares` per method).
+      scenarios, methods: the panels' and the bars' order (top to bottom).
+      labels, titles: display names of the methods and the scenarios.
+    """
+    plt = _plt()
+    labels, titles = labels or {}, titles or {}
+    methods = [m for m in methods if m in shares]
+    fig, axes = plt.subplots(1, len(scenarios), figsize=(3.6 * len(scenarios) + 1.6, 0.34 * len(methods) + 1.3),
+                             sharey=True, squeeze=False)
+    ys = np.arange(len(methods))[::-1]
+    for ax, scen in zip(axes[0], scenarios):
+        left = np.zeros(len(methods))
+        for outcome, colour in OUTCOME_COLOURS.items():
+            width = np.array([shares[m][scen].get(outcome, 0.0) for m in methods])
+            ax.barh(ys, width, left=left, color=colour, height=0.75, label=outcome.replace("_", " "))
+            left += width
+        ax.set_xlim(0, 100)
+        ax.set_xticks([0, 25, 50, 75, 100])
+        ax.set_xlabel("% of trials")
+        ax.set_title(titles.get(scen, scen), fontsize=9)
+        ax.grid(axis="x", alpha=0.3)
+    axes[0][0].set_yticks(ys)
+    axes[0][0].set_yticklabels([labels.get(m, m) for m in methods], fontsize=8)
+    handles, names = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="lower center", ncol=len(OUTCOME_COLOURS), fontsize=8, frameon=False,
+               bbox_to_anchor=(0.5, 0.0))
+    if suptitle:
+        fig.suptitle(suptitle, fontsize=10)
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    _save_fig(fig, path)
+    plt.close(fig)
+    return path
