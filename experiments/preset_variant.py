@@ -5,7 +5,8 @@
 
 `--encoder patchproj_lcn` swaps the built-in encoder (features, reward model and policies);
 `--lighting varied` records each outdoor training drive at its own time of day (`DriveConfig.lighting`);
-`--td3bc-alpha 0.1` sets every TD3-BC run's alpha (`PolicyTrainConfig.alpha`).
+`--td3bc-alpha 0.1` sets every TD3-BC run's alpha (`PolicyTrainConfig.alpha`);
+`--start-jitter 0.4 0.25` starts each training drive up to 0.4 m and 0.25 rad off its world's start.
 Changes only what is asked (every other value is the preset's), records the changes in the run's
 `variant.json` and runs the whole pipeline into `--out` (resumable as `halo-jax benchmark` is: the
 same command again skips the finished stages). For experiments that isolate one difference
@@ -31,6 +32,8 @@ def _variant(p, a):
     drives = {k: v for k, v in (("expert_drives", a.expert_drives), ("danger_drives", a.danger_drives)) if v}
     if a.lighting:
         drives["lighting"] = a.lighting
+    if a.start_jitter:
+        drives["start_jitter_m"], drives["start_jitter_rad"] = a.start_jitter
     if drives:
         p = dataclasses.replace(p, drives=dataclasses.replace(p.drives, **drives))
         changes.update({f"drives.{k}": v for k, v in drives.items()})
@@ -70,6 +73,8 @@ def main(argv=None) -> int:
     ap.add_argument("--encoder", default=None, help="a built-in patchproj encoder (halo_jax.nn.encoders), for "
                     "the features, the reward model's and the policies' configs alike")
     ap.add_argument("--lighting", choices=("day", "varied"), default=None, help="DriveConfig.lighting")
+    ap.add_argument("--start-jitter", type=float, nargs=2, metavar=("M", "RAD"), default=None,
+                    help="DriveConfig.start_jitter_m and start_jitter_rad: each training drive's start jitter")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
 

@@ -110,6 +110,53 @@ def test_trial_worlds_are_seeded_and_randomised():
 
 
 
+def test_jittered_start_is_free_within_bounds_and_training_drives_use_it():
+    """In the open, the start moves by the first uniform draw (by hand: start + u * jitter); next to
+    a box, every returned start is free and within the jitter, shrunk where the full one collides;
+    a training drive's start is jittered only when `DriveConfig` asks, from the drive's seed."""
+    from halo_jax.benchmark.pipeline import _drive_world
+    from halo_jax.benchmark.presets import DriveConfig
+    from halo_jax.errors import InputError
+    from halo_jax.robots import RobotConfig
+    from halo_jax.sim import families as F
+    from halo_jax.sim import world as W
+    from halo_jax.sim.dynamics import in_collision
+
+    robot = RobotConfig.jackal()
+
+    def world(build):
+        b = F.WorldBuilder(W.WorldShape(raster_hw=(40, 40), cell_m=0.5, max_boxes=1, max_cylinders=1,
+                                        max_pedestrians=1), np.random.default_rng(0), background=W.SIDEWALK)
+        build(b)
+        return b.build(start=(5.0, 5.0, 0.3), goal=(15.0, 5.0), family="sidewalk")
+
+    jit = np.array([0.4, 0.4, 0.25])
+    open_ = world(lambda b: None)
+    for seed in range(5):
+        u = np.random.default_rng(seed).uniform(-1.0, 1.0, size=3)
+        got = E.jittered_start(open_, np.random.default_rng(seed), 0.4, 0.25, robot)
+        np.testing.assert_allclose(got, np.array([5.0, 5.0, 0.3]) + u * jit, rtol=0, atol=1e-6)
+    # A box whose face is 0.2 m ahead of the robot's front: many full jitters touch it (0.1 m margin).
+    face = 5.0 + 0.5 * robot.length_m + 0.2
+    boxed = world(lambda b: b.box(face + 0.5, 5.0, 0.5, 2.0, 1.0, (1, 1, 1)))
+    shrunk = 0
+    for seed in range(40):
+        got = E.jittered_start(boxed, np.random.default_rng(seed), 0.4, 0.25, robot)
+        assert np.all(np.abs(got - np.array([5.0, 5.0, 0.3])) <= jit + 1e-9)
+        assert not bool(in_collision(jnp.asarray(got, jnp.float32), boxed, robot, margin_m=0.1))
+        u = np.random.default_rng(seed).uniform(-1.0, 1.0, size=3)
+        shrunk += not np.allclose(got, np.array([5.0, 5.0, 0.3]) + u * jit, atol=1e-6)
+    assert shrunk > 0
+    d0 = DriveConfig()
+    assert _drive_world(d0, robot, open_, 7) is open_
+    d = DriveConfig(start_jitter_m=0.4, start_jitter_rad=0.25)
+    a, b = _drive_world(d, robot, open_, 7), _drive_world(d, robot, open_, 8)
+    np.testing.assert_array_equal(np.asarray(a.start), np.asarray(_drive_world(d, robot, open_, 7).start))
+    assert not np.allclose(np.asarray(a.start), np.asarray(b.start))
+    np.testing.assert_array_equal(np.asarray(a.box_center), np.asarray(open_.box_center))  # only the start moves
+    with pytest.raises(InputError, match="drives.start_jitter_rad"):
+        DriveConfig(start_jitter_rad=-0.1)
+
 def test_trial_metrics_against_hand_values():
     t = np.linspace(0.0, 1.0, 11)
     expert = np.stack([10 * t, 0 * t], -1)[None]                     # 10 m straight

@@ -28,6 +28,9 @@ def test_preset_variant_bad_input_is_one_line_exit_2(tmp_path, bad_input):
                          (["--policy-steps", "7", "--out", tmp_path / "o"], "--steps"),
                          (["--lighting", "dusk", "--out", tmp_path / "o"], "--lighting"),
                          (["--td3bc-alpha", "-1", "--out", tmp_path / "o"], "--alpha"),
+                         (["--start-jitter", "0.4", "-1", "--out", tmp_path / "o"], "drives.start_jitter_rad"),
+                         (["--start-jitter", "nan", "0.2", "--out", tmp_path / "o"], "drives.start_jitter_m"),
+                         (["--start-jitter", "0.4", "--out", tmp_path / "o"], "--start-jitter"),
                          (["--out", afile], str(afile))):
         bad_input.check(args, script="experiments/preset_variant.py", inputs=[afile], outputs=[tmp_path / "o"],
                         match=re.escape(needle))

@@ -56,7 +56,7 @@ from halo_jax.robots import RobotConfig
 __all__ = ["trial_worlds", "evaluation_worlds", "robot_cameras", "simplified_paths", "sim_config", "make_policy",
            "run_method", "trial_record", "trial_metrics", "learned_policy_factory", "halo_dwa_factory",
            "oracle_dwa_policy", "oracle_dwa_carries", "run_seeds", "seed_records", "summarise", "polar_goal", "EvalResult",
-           "final_hits", "OUTCOMES", "trial_outcomes", "outcome_shares"]
+           "final_hits", "OUTCOMES", "trial_outcomes", "outcome_shares", "jittered_start"]
 
 
 def _robots(robot) -> tuple[RobotConfig, ...]:
@@ -68,6 +68,20 @@ def _start_blocked(pose, world, robot):
     from halo_jax.sim.dynamics import in_collision
 
     return in_collision(pose, world, robot, margin_m=0.1)
+
+
+def jittered_start(world, rng: np.random.Generator, jitter_m: float, jitter_rad: float,
+                   robot: RobotConfig | tuple = RobotConfig.jackal()) -> np.ndarray:
+    """(3,) float64 start pose: `world.start` plus a uniform jitter of up to +-jitter_m in x and y
+    and +-jitter_rad in yaw, drawn from `rng`; a jittered pose that would collide (within 0.1 m)
+    for any of the robots is drawn again at half, a quarter, then none of the jitter."""
+    start0 = np.asarray(world.start, np.float64)
+    for scale in (1.0, 0.5, 0.25):
+        cand = start0 + rng.uniform(-1.0, 1.0, size=3) * np.array([jitter_m, jitter_m, jitter_rad]) * scale
+        if not any(bool(_start_blocked(jnp.asarray(cand, jnp.float32), world, r)) for r in _robots(robot)):
+            return cand
+    rng.uniform(-1.0, 1.0, size=3)  # the draw of the unjittered attempt, so what follows is drawn alike
+    return start0
 
 
 def trial_worlds(scenario: str, config, *, robot: RobotConfig | tuple = RobotConfig.jackal()):
@@ -87,15 +101,7 @@ def trial_worlds(scenario: str, config, *, robot: RobotConfig | tuple = RobotCon
     for i in range(config.trials):
         base = layouts[config.world_seeds[i % len(config.world_seeds)]]
         rng = np.random.default_rng([int(config.seed), FAMILIES.index(scenario), i])
-        start0 = np.asarray(base.start, np.float64)
-        start = start0
-        for scale in (1.0, 0.5, 0.25, 0.0):
-            d = rng.uniform(-1.0, 1.0, size=3) * np.array([config.start_jitter_m, config.start_jitter_m,
-                                                            config.start_jitter_rad]) * scale
-            cand = start0 + d
-            if not any(bool(_start_blocked(jnp.asarray(cand, jnp.float32), base, r)) for r in _robots(robot)):
-                start = cand
-                break
+        start = jittered_start(base, rng, config.start_jitter_m, config.start_jitter_rad, robot)
         pos = np.asarray(base.ped_pos, np.float64).copy()
         pref = np.asarray(base.ped_pref_vel, np.float64).copy()
         valid = np.asarray(base.ped_valid)

@@ -223,6 +223,20 @@ def evaluation_key(eval_config):
 # ----------------------------------------------------------------------------- stages
 
 
+def _drive_world(d, robot, world, seed: int):
+    """The world of one training drive: its start pose jittered as `DriveConfig` says (drawn from
+    the drive's world seed), unchanged without a jitter."""
+    if not (d.start_jitter_m or d.start_jitter_rad):
+        return world
+    import jax.numpy as jnp
+
+    from halo_jax.benchmark.evaluate import jittered_start
+
+    rng = np.random.default_rng([int(seed), 1])
+    start = jittered_start(world, rng, d.start_jitter_m, d.start_jitter_rad, robot)
+    return world.replace(start=jnp.asarray(start, jnp.float32))
+
+
 def stage_simulate(ctx: BenchmarkContext) -> dict:
     """Expert and danger drives in the training families, each recorded as a ROS 1 Jackal bag."""
     import jax
@@ -250,7 +264,8 @@ def stage_simulate(ctx: BenchmarkContext) -> dict:
             if not rows:
                 advance()
                 continue
-            worlds = stack_worlds([relight(make_world(fam, seed), hour(seed)) for _, fam, seed in rows])
+            worlds = stack_worlds([_drive_world(d, robot, relight(make_world(fam, seed), hour(seed)), seed)
+                                   for _, fam, seed in rows])
             if kind == "expert":
                 final, trace = run_expert(worlds, _key(p.seed, 2), robot, cfg)
                 n_keep = np.asarray(trace.active).sum(-1)

@@ -70,6 +70,10 @@ class DriveConfig:
         `halo_jax.sim.families.time_of_day`, `relight`; the layouts and the drives stay the same,
         only their frames change). Ours: 'varied' (every preset; docs/benchmark.md, "Training
         drives at every hour").
+      start_jitter_m, start_jitter_rad: each drive starts this far (uniform, up to +- in x and y,
+        m; in yaw, rad) from its world's start pose, drawn from its world seed and shrunk until
+        the start is free (`halo_jax.benchmark.evaluate.jittered_start`). Ours: 0 (every drive
+        starts on its path's centre line, aligned with it).
     """
 
     families: tuple[str, ...] = ("sidewalk", "plaza", "corridor", "street")
@@ -81,10 +85,16 @@ class DriveConfig:
     danger_keep_s: float = 1.0
     frame_noise: bool = True
     lighting: str = "varied"
+    start_jitter_m: float = 0.0
+    start_jitter_rad: float = 0.0
 
     def __post_init__(self):
         if self.lighting not in ("day", "varied"):
             raise InputError(f"drives.lighting: 'day' or 'varied', got {self.lighting!r}")
+        for name in ("start_jitter_m", "start_jitter_rad"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise InputError(f"drives.{name}: a finite number >= 0, got {v!r}")
 
 
 @dataclasses.dataclass(frozen=True)

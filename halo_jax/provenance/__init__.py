@@ -83,6 +83,8 @@ CLASS_LABELS: dict[str, Label] = {
     "DriveConfig.danger_keep_s": _ours("how long before the collision a danger drive is cut"),
     "DriveConfig.frame_noise": _ours("sensor noise on recorded frames"),
     "DriveConfig.lighting": _ours("'varied': each outdoor drive at its own hour, day to night (the night end ours)"),
+    "DriveConfig.start_jitter_m": _ours("0: every drive starts on its path's centre line"),
+    "DriveConfig.start_jitter_rad": _ours("0: every drive starts aligned with its path"),
     # --- extraction
     "ExtractConfig.rate_hz": _ours("5 Hz frames, the control rate; a higher rate repeats frames"),
     "ExtractConfig.gap_s": _ours("a longer gap splits a segment"),
