@@ -73,7 +73,8 @@ class DriveConfig:
       start_jitter_m, start_jitter_rad: each drive starts this far (uniform, up to +- in x and y,
         m; in yaw, rad) from its world's start pose, drawn from its world seed and shrunk until
         the start is free (`halo_jax.benchmark.evaluate.jittered_start`). Ours: 0 (every drive
-        starts on its path's centre line, aligned with it).
+        starts on its path's centre line, aligned with it; 0.4 m / 0.25 rad, the evaluation's
+        jitter, measured and not kept: docs/benchmark.md, "Training drives from jittered starts").
     """
 
     families: tuple[str, ...] = ("sidewalk", "plaza", "corridor", "street")
@@ -328,7 +329,7 @@ def _model(image_px: int, encoder: str, *, feature_dim: int = 384, **kw) -> Rewa
 
 # TD3-BC's alpha in the demo and standard presets (ours; the paper preset keeps CORL's 2.5). At 2.5
 # and our small returns lambda = alpha / mean|Q| outweighs the BC term and the actor leaves the data
-# (0 % in every scenario, every reward); at 0.1 it drives (docs/benchmark.md, "Why TD3-BC does not drive").
+# (0 % in every scenario, every reward); at 0.1 it drives (docs/benchmark.md, "Why TD3-BC did not drive").
 TD3BC_ALPHA = 0.1
 
 

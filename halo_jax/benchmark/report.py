@@ -246,7 +246,7 @@ def outcomes_text(res: dict) -> str:
              "collision with an opaque obstacle (boxes, walls, cylinders), a glass pane or a "
              "pedestrian, or the time limit. Figures: plots/outcomes_<robot>.png.", ""]
     for robot, per_method in outcomes.items():
-        lines += [f"### Driven by the {robot}", "",
+        lines += [f"### Driven by the {robot.capitalize()}", "",
                   "| Scenario | Row | " + " | ".join(o.replace("_", " ") for o in OUTCOMES) + " |",
                   "|" + "---|" * (len(OUTCOMES) + 2)]
         for scen in res["scenarios"]:

@@ -66,9 +66,9 @@ class PolicyTrainConfig:
         'cosine' (CORL), 'warm_restarts' (the paper appendix's CosineAnnealingWarmRestarts) or
         'constant'. TD3-BC keeps its constant rate, BC its cosine decay.
       alpha: TD3-BC's weight of the Q term, lambda = alpha / mean|Q|, passed to
-        `TD3BCConfig.alpha` (CORL: 2.5, the presets'; IQL and BC do not read it). On our small
-        returns 2.5 lets the actor leave the recorded actions (docs/benchmark.md, "Why TD3-BC
-        does not drive").
+        `TD3BCConfig.alpha` (CORL: 2.5, the default and the paper preset's; the demo and
+        standard presets: 0.1, ours; IQL and BC do not read it). On our small returns 2.5 lets
+        the actor leave the recorded actions (docs/benchmark.md, "Why TD3-BC did not drive").
     """
 
     algo: str = "iql"
