@@ -336,20 +336,16 @@ def trial_record(final, trace, config) -> dict:
 
 
 @functools.partial(jax.jit, static_argnums=1)
-def _hits(final, robot):
+def final_hits(final, robot) -> jnp.ndarray:
+    """What each finished trial hit (`halo_jax.sim.dynamics.HIT_KINDS` codes, 0 where it did not
+    collide), from its final state: a trial's state freezes at the step that ends it, so the
+    final pose and pedestrian positions are the collision's. Any leading shape ((N,) or (S, N))."""
     from halo_jax.sim.dynamics import collision_kind
 
     lead = final.step.shape
     flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[len(lead):]), (final.robot.pose, final.world))
     kind = jax.vmap(lambda pose, world: collision_kind(pose, world, robot))(*flat)
     return jnp.where(final.collided.reshape(-1), kind, 0).reshape(lead)
-
-
-def final_hits(final, robot) -> jnp.ndarray:
-    """What each finished trial hit (`halo_jax.sim.dynamics.HIT_KINDS` codes, 0 where it did not
-    collide), from its final state: a trial's state freezes at the step that ends it, so the
-    final pose and pedestrian positions are the collision's. Any leading shape ((N,) or (S, N))."""
-    return _hits(final, robot)
 
 
 #: How a trial ends: the goal reached without a collision, a collision with an opaque obstacle,

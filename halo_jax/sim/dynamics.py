@@ -112,15 +112,24 @@ def footprint_clearance(pose, world, robot: RobotConfig, *, pedestrians: bool = 
       of the world's current ones (for predictions).
     Returns: () float32.
     """
+    gb, gc, gp = _footprint_gaps(pose, world, robot, pedestrians=pedestrians, ped_pos=ped_pos)
+    g = jnp.minimum(jnp.min(gb, initial=jnp.inf), jnp.min(gc, initial=jnp.inf))
+    if pedestrians:
+        g = jnp.minimum(g, jnp.min(gp, initial=jnp.inf))
+    return g
+
+
+def _footprint_gaps(pose, world, robot: RobotConfig, *, pedestrians: bool = True, ped_pos=None):
+    """The footprint's gaps to every box (NB,), cylinder (NC,) and pedestrian (NP,; None without
+    `pedestrians`), +inf for invalid slots (`footprint_clearance`'s and `collision_kind`'s)."""
     half_r = jnp.asarray([0.5 * robot.length_m, 0.5 * robot.width_m], jnp.float32)
     gb = jnp.where(world.box_valid, _rect_box_gap(pose, half_r, world.box_center, world.box_half, world.box_yaw), jnp.inf)
     gc = jnp.where(world.cyl_valid, _rect_circle_gap(pose, half_r, world.cyl_center, world.cyl_radius), jnp.inf)
-    g = jnp.minimum(jnp.min(gb, initial=jnp.inf), jnp.min(gc, initial=jnp.inf))
+    gp = None
     if pedestrians:
         pp = world.ped_pos if ped_pos is None else ped_pos
         gp = jnp.where(world.ped_valid, _rect_circle_gap(pose, half_r, pp, world.ped_radius), jnp.inf)
-        g = jnp.minimum(g, jnp.min(gp, initial=jnp.inf))
-    return g
+    return gb, gc, gp
 
 
 def in_collision(pose, world, robot: RobotConfig, *, margin_m: float = 0.0, pedestrians: bool = True, ped_pos=None):
@@ -136,11 +145,7 @@ def collision_kind(pose, world, robot: RobotConfig):
     """() int32 index into `HIT_KINDS` of what the footprint at `pose` touches: 0 nothing (every
     gap > 0, as `in_collision` is False), else the kind of the deepest touching thing: 1 an opaque
     box or a cylinder, 2 a glass box, 3 a pedestrian (at the world's current positions)."""
-    half_r = jnp.asarray([0.5 * robot.length_m, 0.5 * robot.width_m], jnp.float32)
-    box_gap = _rect_box_gap(pose, half_r, world.box_center, world.box_half, world.box_yaw)
-    gb = jnp.where(world.box_valid, box_gap, jnp.inf)
-    gc = jnp.where(world.cyl_valid, _rect_circle_gap(pose, half_r, world.cyl_center, world.cyl_radius), jnp.inf)
-    gp = jnp.where(world.ped_valid, _rect_circle_gap(pose, half_r, world.ped_pos, world.ped_radius), jnp.inf)
+    gb, gc, gp = _footprint_gaps(pose, world, robot)
     gaps = jnp.stack([
         jnp.minimum(jnp.min(jnp.where(world.box_glass, jnp.inf, gb), initial=jnp.inf), jnp.min(gc, initial=jnp.inf)),
         jnp.min(jnp.where(world.box_glass, gb, jnp.inf), initial=jnp.inf),
