@@ -345,6 +345,9 @@ def read_policy_bundle(path) -> dict:
     for key in ("network", "params"):
         if key not in raw:
             raise InputError(f"{path}: {key}: missing")
+    if isinstance(raw["network"], dict) and "goal_clip_m" not in raw["network"]:
+        # Written before the field: those networks read the goal's distance unclipped.
+        raw["network"] = {**raw["network"], "goal_clip_m": 0.0}
     network = _config(NetworkConfig, raw["network"], f"{path}: network")
     params = _unpack_tree(raw["params"], f"{path}: params")
     _check_params(params, _policy_param_shapes(network, f"{path}: network"), f"{path}: params")

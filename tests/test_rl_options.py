@@ -1,6 +1,7 @@
 """The learned path's options: pooled critics, the state-dependent log-std, the actor's schedules
 (warm restarts by hand), and that IQL / TD3-BC learn with pooled critics."""
 
+import dataclasses
 import math
 
 import jax
@@ -112,10 +113,11 @@ def test_pooled_critic_is_the_mlp_on_pooled_features():
     params = q.init(k[2], feats, goal, acts)
     out = np.asarray(q.apply(params, feats, goal, acts))
     assert out.shape == (3, 4)
-    # NumPy reference: mean over patches ++ (d / 10, cos b, sin b) ++ action -> 32 -> 32 -> 1.
+    # NumPy reference: mean over patches ++ (min(d, 10) / 10, cos b, sin b) ++ action -> 32 -> 32 -> 1.
     p = jax.tree.map(np.asarray, params)["params"]
     g = np.asarray(goal)
-    s = np.concatenate([np.asarray(feats).mean(1), g[:, :1] / 10.0, np.cos(g[:, 1:]), np.sin(g[:, 1:])], -1)
+    s = np.concatenate([np.asarray(feats).mean(1), np.minimum(g[:, :1], 10.0) / 10.0, np.cos(g[:, 1:]),
+                        np.sin(g[:, 1:])], -1)
     h = np.concatenate([np.repeat(s[:, None], 4, 1), np.asarray(acts)], -1)
     for name in ("hidden_0", "hidden_1"):
         h = np.maximum(h @ p[name]["kernel"] + p[name]["bias"], 0.0)
@@ -152,6 +154,50 @@ def test_state_dependent_log_std_and_bundle_round_trip(tmp_path):
     np.testing.assert_allclose(actor.act(feats, goal), cfg.action_scale.denormalize(mean), rtol=1e-6, atol=1e-6)
     with pytest.raises(ValueError, match="log_std"):
         NetworkConfig(log_std="tanh")
+
+
+def test_goal_distance_is_clipped_in_every_network_and_old_bundles_read_unclipped(tmp_path):
+    """By hand: the embedding of a 25 m goal with a 10 m clip is (10 / 10, cos b, sin b); the
+    policy then acts the same for every goal beyond the clip (and differently nearer); a bundle
+    written before the field reads 0 (no clip), its networks' behaviour unchanged."""
+    import json
+
+    import msgpack
+
+    from halo_jax.export import export_policy, load_policy, read_policy_bundle
+    from halo_jax.nn.policy import goal_embedding
+
+    g = jnp.asarray([[25.0, 0.3], [4.0, -1.0]])
+    np.testing.assert_allclose(goal_embedding(g, 10.0, 10.0),
+                               [[1.0, math.cos(0.3), math.sin(0.3)], [0.4, math.cos(-1.0), math.sin(-1.0)]], rtol=1e-6)
+    np.testing.assert_allclose(goal_embedding(g, 10.0)[0, 0], 2.5, rtol=1e-6)
+    cfg = NetworkConfig(trunk=TINY, hidden=(16,))
+    assert cfg.goal_clip_m == 10.0
+    pol = GaussianPolicy(cfg)
+    feats = jnp.broadcast_to(jax.random.normal(jax.random.key(2), (1, 16, 8)), (4, 16, 8))
+    goals = jnp.asarray([[12.0, 0.2], [30.0, 0.2], [5.0, 0.2], [10.0, 0.2]])
+    params = pol.init(jax.random.key(3), feats, goals)
+    mean = np.asarray(pol.apply(params, feats, goals)[0])
+    np.testing.assert_array_equal(mean[0], mean[1])
+    np.testing.assert_array_equal(mean[0], mean[3])
+    assert np.abs(mean[2] - mean[0]).max() > 1e-4
+    critic, acts = PooledQNetwork(POOLED), jnp.zeros((4, 3, 2))
+    q = np.asarray(critic.apply(critic.init(jax.random.key(4), feats, goals, acts), feats, goals, acts))
+    np.testing.assert_array_equal(q[0], q[1])
+    # A bundle from before the field: its network reads the distance as it is.
+    path = export_policy(tmp_path / "p.msgpack", params, cfg)
+    raw = msgpack.unpackb(path.read_bytes(), raw=False)
+    del raw["network"]["goal_clip_m"]
+    path.write_bytes(msgpack.packb(raw, use_bin_type=True))
+    assert read_policy_bundle(path)["network"].goal_clip_m == 0.0
+    old = load_policy(path)
+    unclipped = np.asarray(GaussianPolicy(dataclasses.replace(cfg, goal_clip_m=0.0)).apply(
+        params, feats, goals)[0])
+    np.testing.assert_allclose(old.act(feats, goals), cfg.action_scale.denormalize(unclipped), rtol=1e-6, atol=1e-6)
+    assert not np.allclose(unclipped[0], unclipped[1])
+    with pytest.raises(ValueError, match="goal_clip_m"):
+        NetworkConfig(goal_clip_m=-1.0)
+    json.dumps(cfg.to_dict())  # the run directories' config.json carries it
 
 
 def _regression_batch(n=64):

@@ -11,7 +11,9 @@
 Actions seen by the networks are normalised to [-1, 1] by the robot's limits
 (`ActionScale`); the masks are drawn from the physical (v, omega) they stand for. The goal is
 given in the robot frame as (distance m, bearing rad) and embedded as
-(distance / goal_scale_m, cos bearing, sin bearing), so the bearing's wrap-around is no jump.
+(min(distance, goal_clip_m) / goal_scale_m, cos bearing, sin bearing), so the bearing's
+wrap-around is no jump and a goal farther than the training drives' goals reads as one at the
+clip, in the same direction.
 
 Q also receives the normalised action next to the aggregated feature (`q_action_input`, ours):
 the trajectory mask is a piecewise-constant function of the action, so dQ/da through it is
@@ -102,6 +104,14 @@ class NetworkConfig:
       log_std_min, log_std_max: clamp of the state-independent log-std (CORL's IQL: -20, 2).
       goal_scale_m: distance scale of the goal embedding (m; ours: 10, the mean hindsight goal
         distance).
+      goal_clip_m: the embedding reads the goal's distance clipped to at most this (m; 0: not
+        clipped). Ours: 10, the mean hindsight goal distance. The hindsight goals lie along
+        the training drives' paths, so far goals are rare in training (the standard preset: 10 %
+        farther than 11 m, none beyond 19 m) while the evaluation starts up to 22 m from its
+        goal; unclipped, the networks extrapolated the distance into a turn with the goal dead
+        ahead (docs/rl.md, "Far goals"). A goal beyond the clip reads as one at the clip in
+        the same direction. Bundles written before this field read 0 (their networks saw the
+        distance unclipped).
       q_action_input: concatenate the normalised action to Q's head input (ours, see module doc).
       action_scale: physical <-> [-1, 1] action map (the robot's limits).
       critic: structure of the Q networks: 'trunk' (paper: the reward model's structure,
@@ -119,6 +129,7 @@ class NetworkConfig:
     log_std_min: float = -20.0
     log_std_max: float = 2.0
     goal_scale_m: float = 10.0
+    goal_clip_m: float = 10.0
     q_action_input: bool = True
     action_scale: ActionScale = ActionScale()
     critic: str = "trunk"
@@ -130,6 +141,8 @@ class NetworkConfig:
             raise ValueError(f"NetworkConfig.critic: expected one of {', '.join(CRITICS)}, got {self.critic!r}")
         if self.log_std not in LOG_STDS:
             raise ValueError(f"NetworkConfig.log_std: expected one of {', '.join(LOG_STDS)}, got {self.log_std!r}")
+        if not self.goal_clip_m >= 0:
+            raise ValueError(f"NetworkConfig.goal_clip_m: expected a distance >= 0 (0: no clip), got {self.goal_clip_m}")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -146,16 +159,23 @@ class NetworkConfig:
         return cls(trunk=trunk, action_scale=scale, **rest)
 
 
-def goal_embedding(goal, goal_scale_m: float):
-    """(..., 2) (distance m, bearing rad) -> (..., 3) (distance / scale, cos bearing, sin bearing)."""
+def goal_embedding(goal, goal_scale_m: float, goal_clip_m: float = 0.0):
+    """(..., 2) (distance m, bearing rad) -> (..., 3) (distance / scale, cos bearing, sin bearing),
+    the distance first clipped to at most `goal_clip_m` (0: not clipped)."""
     goal = jnp.asarray(goal, jnp.float32)
     d, b = goal[..., 0], goal[..., 1]
+    if goal_clip_m > 0:
+        d = jnp.minimum(d, goal_clip_m)
     return jnp.stack([d / goal_scale_m, jnp.cos(b), jnp.sin(b)], axis=-1)
 
 
-def _pooled_input(features, goal, goal_scale_m):
+def _goal_input(goal, c: NetworkConfig):
+    return goal_embedding(goal, c.goal_scale_m, c.goal_clip_m)
+
+
+def _pooled_input(features, goal, c: NetworkConfig):
     pooled = jnp.mean(features.astype(jnp.float32), axis=-2)  # (B, d_e): uniform aggregation
-    return jnp.concatenate([pooled, goal_embedding(goal, goal_scale_m)], axis=-1)
+    return jnp.concatenate([pooled, _goal_input(goal, c)], axis=-1)
 
 
 class GaussianPolicy(nn.Module):
@@ -171,7 +191,7 @@ class GaussianPolicy(nn.Module):
     @nn.compact
     def __call__(self, features, goal):
         c = self.config
-        h = _pooled_input(features, goal, c.goal_scale_m)
+        h = _pooled_input(features, goal, c)
         for i, width in enumerate(c.hidden):
             h = nn.relu(nn.Dense(width, name=f"hidden_{i}")(h))
         mean = jnp.tanh(nn.Dense(c.action_dim, name="mean")(h))
@@ -190,7 +210,7 @@ class ValueNetwork(nn.Module):
     @nn.compact
     def __call__(self, features, goal):
         c = self.config
-        h = _pooled_input(features, goal, c.goal_scale_m)
+        h = _pooled_input(features, goal, c)
         for i, width in enumerate(c.hidden):
             h = nn.relu(nn.Dense(width, name=f"hidden_{i}")(h))
         return nn.Dense(1, name="out")(h)[..., 0]
@@ -238,7 +258,7 @@ class QNetwork(nn.Module):
             masks = self.masks(actions)
         w = self.mask_cnn(masks.reshape((b * a,) + masks.shape[2:])).reshape(b, a, p)
         h = aggregate(w, tokens, c.trunk.agg_eps, c.trunk.aggregation)  # (B, A, d)
-        g = jnp.broadcast_to(goal_embedding(goal, c.goal_scale_m)[:, None, :], (b, a, 3))
+        g = jnp.broadcast_to(_goal_input(goal, c)[:, None, :], (b, a, 3))
         parts = [h, g] + ([actions.astype(jnp.float32)] if c.q_action_input else [])
         h = jnp.concatenate(parts, axis=-1)
         for dense in self.head:
@@ -265,7 +285,7 @@ class PooledQNetwork(nn.Module):
     def __call__(self, features, goal, actions, masks=None):
         c = self.config
         b, a = actions.shape[0], actions.shape[1]
-        s = _pooled_input(features, goal, c.goal_scale_m)  # (B, d_e + 3)
+        s = _pooled_input(features, goal, c)  # (B, d_e + 3)
         h = jnp.concatenate([jnp.broadcast_to(s[:, None, :], (b, a, s.shape[-1])), actions.astype(jnp.float32)], -1)
         for i, width in enumerate(c.hidden):
             h = nn.relu(nn.Dense(width, name=f"hidden_{i}")(h))

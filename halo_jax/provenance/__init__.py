@@ -150,6 +150,8 @@ CLASS_LABELS: dict[str, Label] = {
     "NetworkConfig.log_std_min": _paper(f"-20, CORL's IQL; {POL}"),
     "NetworkConfig.log_std_max": _paper(f"2, CORL's IQL; {POL}"),
     "NetworkConfig.goal_scale_m": _ours("goal embedding scale, the mean hindsight goal distance"),
+    "NetworkConfig.goal_clip_m": _ours("the goal's distance clipped at 10 m, the mean hindsight goal distance, "
+                                   "so far evaluation goals stay within the training goals' range"),
     "NetworkConfig.q_action_input": _ours("the action also enters Q's head, besides its mask"),
     "NetworkConfig.critic": _paper(f"'trunk': the critics follow the reward model's structure; {POL}"),
     "ActionScale.low": _ours("the Jackal preset's limits (v_min, -w_max)"),
