@@ -6,7 +6,8 @@
 `--encoder patchproj_lcn` swaps the built-in encoder (features, reward model and policies);
 `--lighting varied` records each outdoor training drive at its own time of day (`DriveConfig.lighting`);
 `--td3bc-alpha 0.1` sets every TD3-BC run's alpha (`PolicyTrainConfig.alpha`);
-`--start-jitter 0.4 0.25` starts each training drive up to 0.4 m and 0.25 rad off its world's start.
+`--start-jitter 0.4 0.25` starts each training drive up to 0.4 m and 0.25 rad off its world's start;
+`--goal-clip 0` gives the policy, V and Q networks the goal's distance unclipped (`NetworkConfig.goal_clip_m`).
 Changes only what is asked (every other value is the preset's), records the changes in the run's
 `variant.json` and runs the whole pipeline into `--out` (resumable as `halo-jax benchmark` is: the
 same command again skips the finished stages). For experiments that isolate one difference
@@ -58,6 +59,9 @@ def _variant(p, a):
     if a.reward_epochs:
         p = dataclasses.replace(p, reward=dataclasses.replace(p.reward, epochs=a.reward_epochs))
         changes["reward.epochs"] = a.reward_epochs
+    if a.goal_clip is not None:
+        p = dataclasses.replace(p, networks=dataclasses.replace(p.networks, goal_clip_m=a.goal_clip))
+        changes["networks.goal_clip_m"] = a.goal_clip
     return p, changes
 
 
@@ -75,6 +79,8 @@ def main(argv=None) -> int:
     ap.add_argument("--lighting", choices=("day", "varied"), default=None, help="DriveConfig.lighting")
     ap.add_argument("--start-jitter", type=float, nargs=2, metavar=("M", "RAD"), default=None,
                     help="DriveConfig.start_jitter_m and start_jitter_rad: each training drive's start jitter")
+    ap.add_argument("--goal-clip", type=float, default=None, metavar="M",
+                    help="NetworkConfig.goal_clip_m: the networks read the goal's distance clipped at M m (0: unclipped)")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
 
