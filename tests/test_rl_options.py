@@ -1,5 +1,5 @@
 """The learned path's options: pooled critics, the state-dependent log-std, the actor's schedules
-(warm restarts by hand), and that IQL / TD3-BC learn with pooled critics."""
+(warm restarts by hand), the goal's distance clip, and that IQL / TD3-BC learn with pooled critics."""
 
 import dataclasses
 import math
@@ -160,8 +160,6 @@ def test_goal_distance_is_clipped_in_every_network_and_old_bundles_read_unclippe
     """By hand: the embedding of a 25 m goal with a 10 m clip is (10 / 10, cos b, sin b); the
     policy then acts the same for every goal beyond the clip (and differently nearer); a bundle
     written before the field reads 0 (no clip), its networks' behaviour unchanged."""
-    import json
-
     import msgpack
 
     from halo_jax.export import export_policy, load_policy, read_policy_bundle
@@ -195,9 +193,9 @@ def test_goal_distance_is_clipped_in_every_network_and_old_bundles_read_unclippe
         params, feats, goals)[0])
     np.testing.assert_allclose(old.act(feats, goals), cfg.action_scale.denormalize(unclipped), rtol=1e-6, atol=1e-6)
     assert not np.allclose(unclipped[0], unclipped[1])
-    with pytest.raises(ValueError, match="goal_clip_m"):
-        NetworkConfig(goal_clip_m=-1.0)
-    json.dumps(cfg.to_dict())  # the run directories' config.json carries it
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="goal_clip_m"):
+            NetworkConfig(goal_clip_m=bad)
 
 
 def _regression_batch(n=64):

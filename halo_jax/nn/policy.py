@@ -106,12 +106,11 @@ class NetworkConfig:
         distance).
       goal_clip_m: the embedding reads the goal's distance clipped to at most this (m; 0: not
         clipped). Ours: 10, the mean hindsight goal distance. The hindsight goals lie along
-        the training drives' paths, so far goals are rare in training (the standard preset: 10 %
-        farther than 11 m, none beyond 19 m) while the evaluation starts up to 22 m from its
-        goal; unclipped, the networks extrapolated the distance into a turn with the goal dead
-        ahead (docs/rl.md, "Far goals"). A goal beyond the clip reads as one at the clip in
-        the same direction. Bundles written before this field read 0 (their networks saw the
-        distance unclipped).
+        the training drives' paths, so goals farther than the drives are long never occur in
+        training, while a deployment may give one; unclipped, the networks extrapolate such a
+        distance, e.g. into a turn with the goal dead ahead (docs/rl.md, "Far goals", has the
+        measurements). A goal beyond the clip reads as one at the clip in the same direction.
+        Bundles written before this field read 0 (their networks saw the distance unclipped).
       q_action_input: concatenate the normalised action to Q's head input (ours, see module doc).
       action_scale: physical <-> [-1, 1] action map (the robot's limits).
       critic: structure of the Q networks: 'trunk' (paper: the reward model's structure,
