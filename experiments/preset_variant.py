@@ -65,7 +65,7 @@ def _variant(p, a):
     return p, changes
 
 
-def main(argv=None) -> int:
+def _parser() -> OneLineParser:
     ap = OneLineParser(prog="preset_variant.py", description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="demo")
     ap.add_argument("--out", required=True)
@@ -80,9 +80,14 @@ def main(argv=None) -> int:
     ap.add_argument("--start-jitter", type=float, nargs=2, metavar=("M", "RAD"), default=None,
                     help="DriveConfig.start_jitter_m and start_jitter_rad: each training drive's start jitter")
     ap.add_argument("--goal-clip", type=float, default=None, metavar="M",
-                    help="NetworkConfig.goal_clip_m: the networks read the goal's distance clipped at M m (0: unclipped)")
+                    help="NetworkConfig.goal_clip_m: the networks read the goal's distance clipped at M m "
+                    "(0: unclipped)")
     ap.add_argument("--no-progress", action="store_true")
-    a = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None) -> int:
+    a = _parser().parse_args(argv)
 
     from halo_jax.benchmark.pipeline import run_benchmark
     from halo_jax.benchmark.presets import get_preset

@@ -39,20 +39,18 @@ def test_preset_variant_bad_input_is_one_line_exit_2(tmp_path, bad_input):
 
 
 def test_preset_variant_changes_only_what_it_names(load_script):
-    """`_variant` on the demo preset: each option replaces its field, records it, and leaves
-    every other field of the preset as it was."""
-    import argparse
+    """`_variant` on the demo preset, on the script's own parsed options: each option replaces
+    its field, records it, and leaves every other field of the preset as it was."""
     import dataclasses
 
     from halo_jax.benchmark.presets import get_preset
 
     mod = load_script("experiments/preset_variant.py")
-    none = dict(expert_drives=None, danger_drives=None, lighting=None, start_jitter=None, policy_steps=None,
-                td3bc_alpha=None, encoder=None, reward_epochs=None, goal_clip=None)
     base = get_preset("demo")
-    same, changes = mod._variant(base, argparse.Namespace(**none))
+    same, changes = mod._variant(base, mod._parser().parse_args(["--out", "o"]))
     assert same == base and changes == {}
-    p, changes = mod._variant(base, argparse.Namespace(**{**none, "goal_clip": 0.0, "td3bc_alpha": 0.5}))
+    args = mod._parser().parse_args(["--out", "o", "--goal-clip", "0", "--td3bc-alpha", "0.5"])
+    p, changes = mod._variant(base, args)
     assert changes == {"networks.goal_clip_m": 0.0, "td3bc.alpha": 0.5}
     assert base.networks.goal_clip_m == 10.0 and p.networks.goal_clip_m == 0.0 and p.td3bc.alpha == 0.5
     assert dataclasses.replace(p, networks=base.networks, td3bc=base.td3bc) == base
