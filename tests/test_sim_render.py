@@ -174,6 +174,27 @@ def test_scene_content_is_where_it_should_be():
     assert a.mean() < 0.5 * img.mean()
 
 
+def test_sensor_noise_only_where_the_world_has_noise():
+    # A noise-free world draws no noise (a branch per frame): with a key it renders exactly the
+    # key-less frame; a noisy world in the same batch still gets its own key's noise.
+    world = _scene()
+    cam = CameraConfig.scand_jackal().resized(64, 36)
+    pose = jnp.asarray([3.0, 8.0, 0.0])
+    clean = world.replace(light=jnp.float32(0.6), noise=jnp.float32(0.0))
+    noisy = clean.replace(noise=jnp.float32(0.05))
+    keyless = np.asarray(jax.jit(lambda w, p: render(w, p, cam))(clean, pose))
+    one = jax.jit(lambda w, p, k: render(w, p, cam, k))
+    np.testing.assert_array_equal(np.asarray(one(clean, pose, jax.random.key(3))), keyless)
+    alone = np.asarray(one(noisy, pose, jax.random.key(4)))
+    diff = alone.astype(int) - keyless.astype(int)
+    assert np.mean(diff != 0) > 0.5 and 4.0 < diff.std() < 20.0  # N(0, 0.05) x 255 = 12.75, clipped
+    both = W.stack_worlds([clean, noisy])
+    keys = jnp.stack([jax.random.key(3), jax.random.key(4)])
+    imgs = np.asarray(jax.jit(jax.vmap(lambda w, k: render(w, pose, cam, k)))(both, keys))
+    np.testing.assert_array_equal(imgs[0], keyless)
+    np.testing.assert_array_equal(imgs[1], alone)
+
+
 def test_render_vmaps_over_worlds_and_poses():
     ws = W.stack_worlds([F.make_world("sidewalk", s) for s in range(2)])
     cam = default_camera(size=32)
