@@ -398,9 +398,9 @@ def _demo() -> BenchmarkPreset:
         td3bc=PolicyTrainConfig(algo="td3bc", alpha=TD3BC_ALPHA, **loop),
         dwa=DWAConfig(),
         # Five trials per seed and scenario, one in each layout: S = 3 gives 15 trials per cell
-        # on the Husky (headline); the same-robot (Jackal) table drives the first seed only, so
-        # the second robot fits the demo's time budget (docs/benchmark.md).
-        eval=EvalConfig(trials=5, time_limit_s=40.0, other_robot_seeds=1),
+        # on the Husky (headline), the only robot the demo drives, for its time budget; the
+        # standard preset adds the same-robot (Jackal) table (docs/benchmark.md).
+        eval=EvalConfig(trials=5, time_limit_s=40.0, robots=("husky",)),
         feature_batch=32, heatmap_frames=4,
         # BC (is it the data, the features or the network?) and the oracle reward with IQL (is
         # it the reward model?): two policy runs and two closed loops; every rung runs in standard.
@@ -421,7 +421,7 @@ def _standard() -> BenchmarkPreset:
         # 0.601 after 12 (the same five seeds and drives; docs/benchmark.md).
         iql=PolicyTrainConfig(algo="iql", **loop),
         td3bc=PolicyTrainConfig(algo="td3bc", alpha=TD3BC_ALPHA, **loop),
-        eval=dataclasses.replace(demo.eval, trials=10, other_robot_seeds=None),
+        eval=dataclasses.replace(demo.eval, trials=10, robots=("husky", "jackal"), other_robot_seeds=None),
     )
 
 
