@@ -627,7 +627,7 @@ def test_cli_ladder_picks_the_rows_and_the_run_is_its_own(tiny_run, bad_input, t
     def preset(*argv):
         return benchmark_preset(build_parser().parse_args(["benchmark", *argv]))
 
-    assert preset("--preset", "demo").ladder == get_preset("demo").ladder == ("bc", "oracle_iql")
+    assert preset("--preset", "demo").ladder == get_preset("demo").ladder == ("bc",)
     p = preset("--preset", "demo", "--ladder", "bc, privileged_iql")
     assert p.ladder == ("bc", "privileged_iql") and p.name == "demo"
     assert dataclasses.replace(p, ladder=get_preset("demo").ladder) == get_preset("demo")  # nothing else changes

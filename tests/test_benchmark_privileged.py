@@ -97,7 +97,7 @@ def test_presets_run_the_rung_but_the_demo(run):
         assert RUNG in p.ladder and {"privileged_features", "reward_privileged",
                                      "policy_privileged_iql"} <= set(P.preset_stages(p)), name
     demo = get_preset("demo")
-    assert demo.ladder == ("bc", "oracle_iql")  # its 15-minute budget is full
+    assert demo.ladder == ("bc",)  # its 15-minute budget is full
     assert not any("privileged" in s for s in P.preset_stages(demo))
     assert LADDER[-1] == RUNG
     # The view: only the features the reward model and the trunk read change.

@@ -16,7 +16,7 @@ def register(sub) -> None:
                     "and manifest.json into --out. Rerunning with the same --out resumes: finished stages "
                     "are skipped.")
     p.add_argument("--preset", default="demo", choices=PRESET_NAMES,
-                   help="sizes of every stage: demo (make demo; 3 seeds, the BC and oracle-reward IQL diagnostics), "
+                   help="sizes of every stage: demo (make demo; 3 seeds, the Husky, the BC diagnostic), "
                         "standard (5 seeds, more drives and updates, every diagnostic), paper (the paper's sizes, DINOv2 "
                         "ViT-S/14; needs --weights), tiny (the test suite); see docs/benchmark.md for their times")
     p.add_argument("--out", default=None, help="run directory (default results/<preset>)")
