@@ -403,8 +403,8 @@ def _demo() -> BenchmarkPreset:
         eval=EvalConfig(trials=5, time_limit_s=40.0, robots=("husky",)),
         feature_batch=32, heatmap_frames=4,
         # BC (is it the data, the features or the network?): one short policy run and one closed
-        # loop. The oracle-reward rung (is it the reward model?) cost the demo 54 s of training
-        # and 29 s of closed loops, over its budget; it and every other rung run in standard.
+        # loop. The oracle-reward rung (is it the reward model?) took the demo over its budget
+        # (docs/benchmark.md); it and every other rung run in standard.
         seeds=3, ladder=("bc",),
     )
 

@@ -446,9 +446,9 @@ def _render(world, pose, camera: CameraConfig, key=None, config: RenderConfig = 
     # --- back to image order, light level and sensor noise.
     colour = colour[jnp.asarray(h["inverse"])] * world.light
     if key is not None:
-        # A noise-free world (every scenario but low light) draws no noise: the same pixels,
-        # and the normal draws were a third of a frame's cost (a real branch per frame, as
-        # `render` maps over a batch).
+        # A noise-free world (every scenario but low light) draws no noise: the same pixels
+        # without the normal draws' share of the frame (a real branch per frame, as `render`
+        # maps over a batch; docs/sim.md).
         noise = jax.lax.cond(world.noise > 0, lambda: world.noise * jax.random.normal(key, colour.shape),
                              lambda: jnp.zeros(colour.shape, colour.dtype))
         colour = colour + noise
