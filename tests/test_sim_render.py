@@ -7,7 +7,7 @@ import numpy as np
 from halo_jax.geometry import CameraConfig
 from halo_jax.sim import families as F
 from halo_jax.sim import world as W
-from halo_jax.sim.render import RenderConfig, default_camera, render
+from halo_jax.sim.render import RenderConfig, _first_min, default_camera, render
 
 
 def _scene():
@@ -153,6 +153,36 @@ def test_renderer_matches_numpy_per_pixel_reference():
         # Edge pixels may flip between two surfaces under float32; everything else agrees to rounding.
         assert np.mean(diff <= 2) >= 0.97, (pose, np.mean(diff <= 2))
         assert np.mean(diff) < 2.0
+
+
+def test_renderer_without_boxes_matches_the_reference():
+    # No box in view: the renderer skips the box intersections (a branch), and the frame is
+    # still the ray caster's, which tests every primitive.
+    world = _scene()
+    world = world.replace(box_valid=jnp.zeros_like(world.box_valid))
+    cfg = RenderConfig()
+    cam = CameraConfig.scand_jackal().resized(32, 24)
+    pose = (4.5, 7.2, 0.35)
+    got = np.asarray(jax.jit(lambda w, p: render(w, p, cam, None, cfg))(world, jnp.asarray(pose)))
+    diff = np.abs(got.astype(int) - _reference(world, pose, cam, cfg).astype(int)).max(-1)
+    assert np.mean(diff <= 2) >= 0.97 and np.mean(diff) < 2.0
+    # The bush, pole and pedestrian are still drawn: the frame differs from the box-free
+    # frame only where the boxes were.
+    full = np.asarray(jax.jit(lambda w, p: render(w, p, cam, None, cfg))(_scene(), jnp.asarray(pose)))
+    assert 0.02 < np.mean(np.any(got != full, -1)) < 0.9
+
+
+def test_first_min_is_argmin_and_its_value_with_ties():
+    rng = np.random.default_rng(0)
+    # Small integers: many ties, which argmin breaks towards the lower index.
+    a = jnp.asarray(rng.integers(0, 3, (4, 6, 50)).astype(np.float32))
+    b = jnp.asarray(rng.integers(0, 2, (4, 6, 50)).astype(np.float32))
+    for (t, k), x in zip(jax.jit(_first_min)((a, b)), (a, b)):
+        ref = np.argmin(np.asarray(x), 1)
+        np.testing.assert_array_equal(np.asarray(k), ref)
+        np.testing.assert_array_equal(np.asarray(t), np.asarray(x).min(1))
+    (t, k), = _first_min((jnp.full((1, 3, 2), 7.0),))
+    np.testing.assert_array_equal(np.asarray(k), [[0, 0]])
 
 
 def test_scene_content_is_where_it_should_be():

@@ -36,13 +36,14 @@ def test_batched_render_is_the_vectorised_render_bit_for_bit():
     f = lambda r: jax.jit(jax.vmap(lambda p, q: r(w0.replace(ped_pos=q), p, CAM)))(poses, peds)  # noqa: E731
     np.testing.assert_array_equal(np.asarray(f(R.render)), np.asarray(f(_plain_render)))
     # Geometry: the same classes; depth (a float output, not rounded to uint8 like the image)
-    # within rounding, as XLA orders the ray-length sum differently in the wide program.
+    # within rounding (a few ulp), as XLA orders the ray-length sum differently in the wide
+    # program.
     (da, sa), (db, sb) = (jax.jit(jax.vmap(lambda w, p, r=r: r(w, p, CAM, R.RenderConfig())))(ws, poses)
                           for r in (lambda w, p, c, k: R.render_geometry(w, p, c, k), R._render_geometry))
     np.testing.assert_array_equal(np.asarray(sa), np.asarray(sb))
     np.testing.assert_array_equal(np.isinf(np.asarray(da)), np.isinf(np.asarray(db)))
     fin = np.isfinite(np.asarray(db))
-    np.testing.assert_allclose(np.asarray(da)[fin], np.asarray(db)[fin], rtol=3e-7, atol=0)
+    np.testing.assert_allclose(np.asarray(da)[fin], np.asarray(db)[fin], rtol=6e-7, atol=0)
 
 
 def test_closed_loop_with_fast_render_drives_the_same(monkeypatch):

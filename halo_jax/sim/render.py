@@ -136,14 +136,15 @@ def _box_hits(o, zc, d, center, half, yaw, height):
 
     Args: o (2,) ray origin xy; zc () origin height; d (P, 3) directions (world);
       center (K, 2), half (K, 2), yaw (K,), height (K,).
-    Returns: t (P, K) entry parameter along d (BIG where missed).
+    Returns: t (K, P) entry parameter along d (BIG where missed), primitive-major: the renderer
+      reduces over the K candidates of every ray.
     """
-    cs, sn = jnp.cos(yaw), jnp.sin(yaw)
+    cs, sn = jnp.cos(yaw)[:, None], jnp.sin(yaw)[:, None]                # (K, 1)
     rel = o[None, :] - center                                            # (K, 2)
-    olx = cs * rel[:, 0] + sn * rel[:, 1]                                # (K,)
-    oly = -sn * rel[:, 0] + cs * rel[:, 1]
-    dx, dy = d[:, 0:1], d[:, 1:2]                                        # (P, 1)
-    dlx = cs * dx + sn * dy                                              # (P, K)
+    olx = cs * rel[:, 0:1] + sn * rel[:, 1:2]                            # (K, 1)
+    oly = -sn * rel[:, 0:1] + cs * rel[:, 1:2]
+    dx, dy = d[None, :, 0], d[None, :, 1]                                # (1, P)
+    dlx = cs * dx + sn * dy                                              # (K, P)
     dly = -sn * dx + cs * dy
 
     def slab(ol, dl, h):
@@ -152,9 +153,9 @@ def _box_hits(o, zc, d, center, half, yaw, height):
         t2 = (h - ol) * inv
         return jnp.minimum(t1, t2), jnp.maximum(t1, t2)
 
-    nx0, fx0 = slab(olx, dlx, half[:, 0])
-    ny0, fy0 = slab(oly, dly, half[:, 1])
-    zlo, zhi = _z_slab(zc, d[:, 2:3], height[None, :])
+    nx0, fx0 = slab(olx, dlx, half[:, 0:1])
+    ny0, fy0 = slab(oly, dly, half[:, 1:2])
+    zlo, zhi = _z_slab(zc, d[None, :, 2], height[:, None])
     entry = jnp.maximum(jnp.maximum(nx0, ny0), zlo)
     exit_ = jnp.minimum(jnp.minimum(fx0, fy0), zhi)
     return jnp.where((entry <= exit_) & (entry > 1e-4), entry, _BIG)
@@ -180,18 +181,18 @@ def _box_normal(hit, z, center, half, yaw, height):
 
 
 def _circle_hits(o, zc, d, center, radius, height):
-    """Ray / vertical cylinder intersections; same shapes as `_box_hits`."""
+    """Ray / vertical cylinder intersections; same shapes as `_box_hits` (t is (K, P))."""
     m = o[None, :] - center                                              # (K, 2)
-    dx, dy = d[:, 0:1], d[:, 1:2]
-    a = jnp.maximum(dx * dx + dy * dy, _EPS)                             # (P, 1)
-    b = dx * m[:, 0] + dy * m[:, 1]                                      # (P, K) half of the usual b
-    c = m[:, 0] ** 2 + m[:, 1] ** 2 - radius ** 2                        # (K,)
+    dx, dy = d[None, :, 0], d[None, :, 1]                                # (1, P)
+    a = jnp.maximum(dx * dx + dy * dy, _EPS)                             # (1, P)
+    b = dx * m[:, 0:1] + dy * m[:, 1:2]                                  # (K, P) half of the usual b
+    c = (m[:, 0] ** 2 + m[:, 1] ** 2 - radius ** 2)[:, None]             # (K, 1)
     disc = b * b - a * c
     sq = jnp.sqrt(jnp.maximum(disc, 0.0))
     inv_a = 1.0 / a
     t0 = (-b - sq) * inv_a
     t1 = (-b + sq) * inv_a
-    zlo, zhi = _z_slab(zc, d[:, 2:3], height[None, :])
+    zlo, zhi = _z_slab(zc, d[None, :, 2], height[:, None])
     entry = jnp.maximum(t0, zlo)
     exit_ = jnp.minimum(t1, zhi)
     return jnp.where((disc >= 0) & (entry <= exit_) & (entry > 1e-4), entry, _BIG)
@@ -250,6 +251,30 @@ def _strip_select(rel_world, yaw, bound, valid, ranges, k, max_range):
     return sel, jnp.take_along_axis(ok, sel, axis=1)
 
 
+def _first_min(ts):
+    """For each (S, K, P) array of `ts`, the minimum over axis 1 and the first k that attains it
+    (`jnp.argmin` and the value at it, for NaN-free input), all in one variadic reduction.
+
+    Why not `argmin` + `take_along_axis`: XLA:CPU fuses the (costly) computation of t into every
+    reduction and gather that reads it, so the box intersections ran four times per frame; here
+    they run once for the opaque and the glass minimum together (docs/sim.md)."""
+    shape = ts[0].shape
+    k = jax.lax.broadcasted_iota(jnp.int32, shape, 1)
+    operands = [x for t in ts for x in (t, k)]
+    inits = [x for _ in ts for x in (jnp.float32(jnp.inf), jnp.int32(shape[1]))]
+
+    def pick(a, b):
+        out = []
+        for j in range(0, len(a), 2):
+            (va, ka), (vb, kb) = a[j:j + 2], b[j:j + 2]
+            take_a = (va < vb) | ((va == vb) & (ka < kb))
+            out += [jnp.where(take_a, va, vb), jnp.where(take_a, ka, kb)]
+        return tuple(out)
+
+    res = jax.lax.reduce(tuple(operands), tuple(inits), pick, (1,))
+    return [(res[j], res[j + 1]) for j in range(0, len(res), 2)]
+
+
 def _scene_hits(world, pose, camera: CameraConfig, config: RenderConfig) -> dict:
     """Every pixel's ray against the scene, in strip-major order (shared by `render` and
     `render_geometry`): ray directions, ground hit and raster cell, and the nearest box, cylinder
@@ -278,10 +303,17 @@ def _scene_hits(world, pose, camera: CameraConfig, config: RenderConfig) -> dict
     bound_b = jnp.linalg.norm(world.box_half, axis=-1)
     sel_b, ok_b = _strip_select(world.box_center - o, yaw, bound_b, world.box_valid, ranges, config.max_boxes,
                                 config.draw_range_m)
-    tb = jax.vmap(lambda ds, sl: _box_hits(o, zc, ds, world.box_center[sl], world.box_half[sl], world.box_yaw[sl],
-                                           world.box_height[sl]))(d_s, sel_b)           # (S, Ps, K)
-    tb = jnp.where(ok_b[:, None, :], tb, _BIG)
-    glass = world.box_glass[sel_b][:, None, :]
+
+    def box_hits():
+        tb = jax.vmap(lambda ds, sl: _box_hits(o, zc, ds, world.box_center[sl], world.box_half[sl],
+                                               world.box_yaw[sl], world.box_height[sl]))(d_s, sel_b)
+        return jnp.where(ok_b[:, :, None], tb, _BIG)                    # (S, K, Ps)
+
+    # No box near enough to any strip: no intersections to compute. The branch also keeps the
+    # hits in one buffer that the reductions below read, where XLA would otherwise fuse the
+    # intersections into each of them and compute them once per reader (docs/sim.md).
+    tb = jax.lax.cond(jnp.any(ok_b), box_hits, lambda: jnp.full(ok_b.shape + (d_s.shape[1],), _BIG, jnp.float32))
+    glass = world.box_glass[sel_b][:, :, None]
 
     # --- cylinders and pedestrians.
     c_center = jnp.concatenate([world.cyl_center, world.ped_pos])
@@ -291,18 +323,17 @@ def _scene_hits(world, pose, camera: CameraConfig, config: RenderConfig) -> dict
     c_valid = jnp.concatenate([world.cyl_valid, world.ped_valid])
     sel_c, ok_c = _strip_select(c_center - o, yaw, c_radius, c_valid, ranges, config.max_circles, config.draw_range_m)
     tc = jax.vmap(lambda ds, sl: _circle_hits(o, zc, ds, c_center[sl], c_radius[sl], c_height[sl]))(d_s, sel_c)
-    tc = jnp.where(ok_c[:, None, :], tc, _BIG)
+    tc = jnp.where(ok_c[:, :, None], tc, _BIG)
 
-    def nearest(t, sel):
-        k = jnp.argmin(t, -1)                                            # (S, Ps)
-        return (jnp.take_along_axis(t, k[..., None], -1)[..., 0].reshape(-1),
-                jnp.take_along_axis(sel, k, axis=1).reshape(-1))
+    def nearest(sel, *ts):
+        """Per (strip, pixel) the smallest of each t over the K candidates and its primitive."""
+        out = _first_min(ts)
+        return [(t.reshape(-1), jnp.take_along_axis(sel, k, axis=1).reshape(-1)) for t, k in out]
 
-    # --- nearest opaque surface, and the glass panes.
-    t_b, bi = nearest(jnp.where(glass, _BIG, tb), sel_b)
-    t_c, ci = nearest(tc, sel_c)
-    tg = jnp.where(glass, tb, _BIG)                                     # (S, Ps, K)
-    t_g, gi = nearest(tg, sel_b)
+    # --- nearest opaque surface, and the glass panes (one pass over the box hits for both).
+    tg = jnp.where(glass, tb, _BIG)                                     # (S, K, Ps)
+    (t_b, bi), (t_g, gi) = nearest(sel_b, jnp.where(glass, _BIG, tb), tg)
+    (t_c, ci), = nearest(sel_c, tc)
     return dict(o=o, zc=zc, d=d, gx=gx, gy=gy, i=i, j=j, below=below, t_ground=t_ground, c_center=c_center,
                 c_radius=c_radius, c_height=c_height, c_ped=c_ped, t_b=t_b, bi=bi, t_c=t_c, ci=ci, tg=tg, t_g=t_g,
                 gi=gi, inverse=inverse)
@@ -428,7 +459,7 @@ def _render(world, pose, camera: CameraConfig, key=None, config: RenderConfig = 
     colour = jnp.where((t_obj < t_ground)[:, None], obj_rgb, jnp.where(below[:, None], ground_rgb, sky))
 
     # --- glass panes in front of the nearest opaque surface.
-    n_panes = jnp.sum(tg < t_near.reshape(tg.shape[:2])[..., None], -1).reshape(-1).astype(jnp.float32)
+    n_panes = jnp.sum(tg < t_near.reshape(tg.shape[0], 1, tg.shape[2]), 1).reshape(-1).astype(jnp.float32)
     keep = (1.0 - config.glass_alpha) ** n_panes
     tint = jnp.asarray(config.glass_tint, jnp.float32)
     n_g = _box_normal(o[None, :] + t_g[:, None] * d[:, :2], zc + t_g * d[:, 2], world.box_center[gi],
