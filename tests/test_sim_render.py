@@ -166,8 +166,8 @@ def test_renderer_without_boxes_matches_the_reference():
     got = np.asarray(jax.jit(lambda w, p: render(w, p, cam, None, cfg))(world, jnp.asarray(pose)))
     diff = np.abs(got.astype(int) - _reference(world, pose, cam, cfg).astype(int)).max(-1)
     assert np.mean(diff <= 2) >= 0.97 and np.mean(diff) < 2.0
-    # The bush, pole and pedestrian are still drawn: the frame differs from the box-free
-    # frame only where the boxes were.
+    # Not a blank frame: with its boxes the scene differs from it in part of the image only
+    # (where the wall, the pane and the low box are), the rest is drawn the same.
     full = np.asarray(jax.jit(lambda w, p: render(w, p, cam, None, cfg))(_scene(), jnp.asarray(pose)))
     assert 0.02 < np.mean(np.any(got != full, -1)) < 0.9
 
