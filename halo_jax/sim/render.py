@@ -256,8 +256,8 @@ def _first_min(ts):
     (`jnp.argmin` and the value at it, for NaN-free input), all in one variadic reduction.
 
     Why not `argmin` + `take_along_axis`: XLA:CPU fuses the (costly) computation of t into every
-    reduction and gather that reads it, so the box intersections ran four times per frame; here
-    they run once for the opaque and the glass minimum together (docs/sim.md)."""
+    reduction and gather that reads it; here the opaque and the glass minimum come out of one
+    pass with their values, and no gather reads t again (docs/sim.md)."""
     shape = ts[0].shape
     k = jax.lax.broadcasted_iota(jnp.int32, shape, 1)
     operands = [x for t in ts for x in (t, k)]
