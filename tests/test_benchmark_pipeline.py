@@ -157,6 +157,37 @@ def test_jittered_start_is_free_within_bounds_and_training_drives_use_it():
     with pytest.raises(InputError, match="drives.start_jitter_rad"):
         DriveConfig(start_jitter_rad=-0.1)
 
+def test_training_drives_get_oncoming_walkers_only_when_asked():
+    """`DriveConfig.oncoming_walkers`: each expert world gets its walkers along the part of its first
+    drive that ran (`trace.active`), drawn from its own world seed; the count is checked."""
+    from types import SimpleNamespace
+
+    from halo_jax.benchmark.pipeline import _with_oncoming_walkers
+    from halo_jax.benchmark.presets import DriveConfig
+    from halo_jax.errors import InputError
+    from halo_jax.sim import families as F
+    from halo_jax.sim import world as W
+
+    worlds = W.stack_worlds([F.make_world("sidewalk", 3), F.make_world("corridor", 4)])
+    t = np.arange(30)
+    pose = np.zeros((2, 30, 3), np.float32)
+    pose[0, :, 0], pose[0, :, 1] = 1.5 + 0.4 * t, np.asarray(worlds.start)[0, 1]
+    pose[1, :, 0], pose[1, :, 1] = 1.2 + 0.3 * t, np.asarray(worlds.start)[1, 1]
+    active = t[None] < np.array([[30], [20]])  # the second drive ended after 20 steps
+    d = DriveConfig(oncoming_walkers=2)
+    got = _with_oncoming_walkers(d, worlds, SimpleNamespace(pose=pose, active=active), [1003, 1004])
+    for r, (seed, n) in enumerate(((1003, 30), (1004, 20))):
+        want = F.add_oncoming_walkers(W.unstack_world(worlds, r), pose[r, :n, :2], 2,
+                                      np.random.default_rng([seed, 2]), d.dt)
+        for a, b in zip(jax.tree.leaves(W.unstack_world(got, r)), jax.tree.leaves(want)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        assert int(np.asarray(want.ped_valid).sum()) > int(np.asarray(worlds.ped_valid)[r].sum())
+    assert DriveConfig().oncoming_walkers == 0
+    for bad in (-1, 1.5, True):
+        with pytest.raises(InputError, match="drives.oncoming_walkers"):
+            DriveConfig(oncoming_walkers=bad)
+
+
 def test_trial_metrics_against_hand_values():
     t = np.linspace(0.0, 1.0, 11)
     expert = np.stack([10 * t, 0 * t], -1)[None]                     # 10 m straight

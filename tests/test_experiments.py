@@ -31,6 +31,8 @@ def test_preset_variant_bad_input_is_one_line_exit_2(tmp_path, bad_input):
                          (["--start-jitter", "0.4", "-1", "--out", tmp_path / "o"], "drives.start_jitter_rad"),
                          (["--start-jitter", "nan", "0.2", "--out", tmp_path / "o"], "drives.start_jitter_m"),
                          (["--start-jitter", "0.4", "--out", tmp_path / "o"], "--start-jitter"),
+                         (["--oncoming-walkers", "-1", "--out", tmp_path / "o"], "drives.oncoming_walkers"),
+                         (["--oncoming-walkers", "two", "--out", tmp_path / "o"], "--oncoming-walkers"),
                          (["--goal-clip", "-1", "--out", tmp_path / "o"], "goal_clip_m"),
                          (["--goal-clip", "nan", "--out", tmp_path / "o"], "goal_clip_m"),
                          (["--out", afile], str(afile))):
@@ -54,6 +56,9 @@ def test_preset_variant_changes_only_what_it_names(load_script):
     assert changes == {"networks.goal_clip_m": 0.0, "td3bc.alpha": 0.5}
     assert base.networks.goal_clip_m == 10.0 and p.networks.goal_clip_m == 0.0 and p.td3bc.alpha == 0.5
     assert dataclasses.replace(p, networks=base.networks, td3bc=base.td3bc) == base
+    p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--oncoming-walkers", "2"]))
+    assert changes == {"drives.oncoming_walkers": 2} and p.drives.oncoming_walkers == 2
+    assert dataclasses.replace(p, drives=base.drives) == base and base.drives.oncoming_walkers == 0
 
 
 def test_halo_dwa_influence_bad_input_is_one_line_exit_2(tmp_path, bad_input):

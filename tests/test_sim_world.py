@@ -115,3 +115,91 @@ def test_bad_inputs():
         F.make_world("moon", 0)
     with pytest.raises(InputError, match="bad.npz"):
         W.load_world("/nonexistent/bad.npz")
+
+
+def _open_world(peds=1, max_pedestrians=3):
+    b = F.WorldBuilder(W.WorldShape(raster_hw=(48, 48), cell_m=0.5, max_boxes=1, max_cylinders=1,
+                                    max_pedestrians=max_pedestrians), np.random.default_rng(0), background=W.SIDEWALK)
+    for k in range(peds):
+        b.ped(20.0, 3.0 + k, 0.0, 1.0)
+    return b.build(start=(1.0, 10.0, 0.0), goal=(21.0, 10.0), family="sidewalk")
+
+
+def test_oncoming_walkers_start_where_they_meet_the_robot_and_walk_back_along_its_path():
+    """On a straight path at 1 m/s (one point per 0.5 s step), each walker is where, walking back at
+    its speed, it reaches its meeting point when the robot does (by hand from the same draws); the
+    free slots fill in order and nothing else in the world changes."""
+    world = _open_world()
+    dt = 0.5
+    path = np.stack([1.0 + 0.5 * np.arange(41), np.full(41, 10.0)], -1)  # x 1 -> 21 m at 1 m/s
+    got = F.add_oncoming_walkers(world, path, 5, np.random.default_rng(3), dt)
+    valid = np.asarray(got.ped_valid)
+    assert valid.tolist() == [True, True, True]  # the two free slots, not five
+    for name in ("ped_pos", "ped_vel", "ped_radius", "ped_rgb"):
+        np.testing.assert_array_equal(np.asarray(getattr(got, name))[0], np.asarray(getattr(world, name))[0])
+    for name in ("box_center", "goal", "start", "terrain_rgb"):
+        np.testing.assert_array_equal(np.asarray(getattr(got, name)), np.asarray(getattr(world, name)))
+    rng = np.random.default_rng(3)
+    s = 0.5 * np.arange(41)
+    for j in (1, 2):
+        u, speed = rng.uniform(0.3, 0.8), rng.uniform(0.6, 1.2)
+        side = rng.uniform(-0.3, 0.3)
+        rng.uniform(size=2), rng.uniform(size=3)  # radius, height, colour
+        i_m = int(np.searchsorted(s, u * 20.0))
+        i_q = min(int(np.searchsorted(s, s[i_m] + speed * i_m * dt)), 40)
+        np.testing.assert_allclose(np.asarray(got.ped_pos)[j], [path[i_q, 0], 10.0 - side], atol=1e-5)  # left of -x
+        np.testing.assert_allclose(np.asarray(got.ped_pref_vel)[j], [-speed, 0.0], atol=1e-6)
+        np.testing.assert_allclose(np.asarray(got.ped_vel)[j], [-speed, 0.0], atol=1e-6)
+        # It reaches the meeting point when the robot does, to within one 0.5 m path step (its start
+        # is the first path point at least its walk away; earlier only where the path ends first).
+        walk = (path[i_q, 0] - path[i_m, 0]) / speed
+        assert (i_q == 40 or walk >= i_m * dt - 1e-9) and walk <= i_m * dt + 0.5 / speed + 1e-9
+    # The same draws give the same walkers; none are added without a free slot or with count 0.
+    again = F.add_oncoming_walkers(world, path, 5, np.random.default_rng(3), dt)
+    np.testing.assert_array_equal(np.asarray(again.ped_pos), np.asarray(got.ped_pos))
+    full = F.add_oncoming_walkers(got, path, 2, np.random.default_rng(4), dt)
+    np.testing.assert_array_equal(np.asarray(full.ped_pos), np.asarray(got.ped_pos))
+    none = F.add_oncoming_walkers(world, path, 0, np.random.default_rng(3), dt)
+    np.testing.assert_array_equal(np.asarray(none.ped_valid), np.asarray(world.ped_valid))
+    with pytest.raises(InputError, match="path"):
+        F.add_oncoming_walkers(world, path[:, :1], 1, np.random.default_rng(0), dt)
+
+
+def _seg_dist(points, a, b):
+    """Distance of each point to the segment a-b (NumPy, by hand)."""
+    ab = b - a
+    t = np.clip((points - a) @ ab / (ab @ ab), 0.0, 1.0)
+    return np.hypot(*(points - (a + t[:, None] * ab)).T)
+
+
+def test_oncoming_walkers_past_a_bend_start_on_the_near_leg():
+    """An L-shaped path (east 10 m, then north 10 m, 0.5 m per 0.5 s step): each walker starts at the
+    furthest path point up to its full start from which the straight walk back to its meeting point
+    stays within 0.4 m of the path (a brute-force reference over the same draws); past the bend that
+    is nearer than the full start, for some walkers of these seeds."""
+    world = _open_world(peds=0, max_pedestrians=8)
+    leg_a = np.stack([np.linspace(1.0, 11.0, 21), np.full(21, 10.0)], -1)
+    leg_b = np.stack([np.full(20, 11.0), np.linspace(10.5, 20.0, 20)], -1)
+    path = np.concatenate([leg_a, leg_b])
+    s = 0.5 * np.arange(len(path))
+    nearer = 0
+    for seed in range(6):
+        got = F.add_oncoming_walkers(world, path, 8, np.random.default_rng(seed), 0.5)
+        rng, j = np.random.default_rng(seed), 0
+        for _ in range(8):
+            u, speed, side = rng.uniform(0.3, 0.8), rng.uniform(0.6, 1.2), rng.uniform(-0.3, 0.3)
+            rng.uniform(size=2), rng.uniform(size=3)
+            i_m = int(np.searchsorted(s, u * s[-1]))
+            full = min(int(np.searchsorted(s, s[i_m] + speed * i_m * 0.5)), len(path) - 1)
+            i_q = next(q for q in range(full, i_m, -1)
+                       if q == i_m + 1 or _seg_dist(path[i_m:q], path[q], path[i_m]).max() <= 0.4)
+            heading = (path[i_m] - path[i_q]) / np.hypot(*(path[i_m] - path[i_q]))
+            start = path[i_q] + side * np.array([-heading[1], heading[0]])
+            if np.hypot(*(start - path[0])) < 2.5:
+                continue
+            np.testing.assert_allclose(np.asarray(got.ped_pos)[j], start, atol=1e-5)
+            np.testing.assert_allclose(np.asarray(got.ped_pref_vel)[j], speed * heading, atol=1e-5)
+            nearer += i_q < full
+            j += 1
+        assert int(np.asarray(got.ped_valid).sum()) == j
+    assert nearer > 0

@@ -237,6 +237,18 @@ def _drive_world(d, robot, world, seed: int):
     return world.replace(start=jnp.asarray(start, jnp.float32))
 
 
+def _with_oncoming_walkers(d, worlds, trace, seeds):
+    """The stacked expert worlds with `d.oncoming_walkers` walkers added to each, towards the robot
+    along the path its expert drove there (`trace`: the first drives), drawn from the world seed."""
+    from halo_jax.sim.families import add_oncoming_walkers
+    from halo_jax.sim.world import stack_worlds, unstack_world
+
+    pose, active = np.asarray(trace.pose), np.asarray(trace.active)
+    return stack_worlds([add_oncoming_walkers(unstack_world(worlds, r), pose[r, active[r], :2], d.oncoming_walkers,
+                                              np.random.default_rng([int(seed), 2]), d.dt)
+                         for r, seed in enumerate(seeds)])
+
+
 def stage_simulate(ctx: BenchmarkContext) -> dict:
     """Expert and danger drives in the training families, each recorded as a ROS 1 Jackal bag."""
     import jax
@@ -268,6 +280,9 @@ def stage_simulate(ctx: BenchmarkContext) -> dict:
                                    for _, fam, seed in rows])
             if kind == "expert":
                 final, trace = run_expert(worlds, _key(p.seed, 2), robot, cfg)
+                if d.oncoming_walkers:
+                    worlds = _with_oncoming_walkers(d, worlds, trace, [seed for _, _, seed in rows])
+                    final, trace = run_expert(worlds, _key(p.seed, 2), robot, cfg)
                 n_keep = np.asarray(trace.active).sum(-1)
                 reached, collided = np.asarray(final.reached), np.asarray(final.collided)
             else:

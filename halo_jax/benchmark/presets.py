@@ -75,6 +75,11 @@ class DriveConfig:
         the start is free (`halo_jax.benchmark.evaluate.jittered_start`). Ours: 0 (every drive
         starts on its path's centre line, aligned with it; 0.4 m / 0.25 rad, the evaluation's
         jitter, measured and not kept: docs/benchmark.md, "Training drives from jittered starts").
+      oncoming_walkers: pedestrians added to each expert drive's world, walking towards the robot
+        along the path the expert drove there first; the expert then drives that world again and
+        the second drive is the one recorded (`halo_jax.sim.families.add_oncoming_walkers`, up to
+        the world's free pedestrian slots; drawn from the drive's world seed). Ours: 0 (the
+        families' own walkers only; docs/benchmark.md, "Training drives towards pedestrians").
     """
 
     families: tuple[str, ...] = ("sidewalk", "plaza", "corridor", "street")
@@ -88,8 +93,12 @@ class DriveConfig:
     lighting: str = "varied"
     start_jitter_m: float = 0.0
     start_jitter_rad: float = 0.0
+    oncoming_walkers: int = 0
 
     def __post_init__(self):
+        if not (isinstance(self.oncoming_walkers, int) and not isinstance(self.oncoming_walkers, bool)
+                and self.oncoming_walkers >= 0):
+            raise InputError(f"drives.oncoming_walkers: an integer >= 0, got {self.oncoming_walkers!r}")
         if self.lighting not in ("day", "varied"):
             raise InputError(f"drives.lighting: 'day' or 'varied', got {self.lighting!r}")
         for name in ("start_jitter_m", "start_jitter_rad"):

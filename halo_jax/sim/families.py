@@ -19,7 +19,8 @@ from halo_jax.errors import InputError
 from halo_jax.sim.world import (CROSSWALK, EVAL_SCENARIOS, FAMILIES, FLOOR, GRASS, ROAD, SIDEWALK,
                                 TRAIN_FAMILIES, World, WorldShape)
 
-__all__ = ["WorldBuilder", "make_world", "relight", "time_of_day", "FAMILIES", "TRAIN_FAMILIES", "EVAL_SCENARIOS"]
+__all__ = ["WorldBuilder", "make_world", "relight", "time_of_day", "add_oncoming_walkers", "FAMILIES", "TRAIN_FAMILIES",
+           "EVAL_SCENARIOS"]
 
 # Base colours (RGB 0..255, ours).
 _PALETTE = np.array([[74, 122, 52], [168, 166, 158], [58, 58, 64], [58, 58, 64], [186, 168, 140]], np.float32)
@@ -446,3 +447,63 @@ def make_world(family: str, seed: int, shape: WorldShape = WorldShape()) -> Worl
     b = WorldBuilder(shape, rng)
     start, goal = gen(b)
     return b.build(start=start, goal=goal, family=family, **extra)
+
+
+def add_oncoming_walkers(world: World, path, count: int, rng: np.random.Generator, dt: float, *,
+                         speed_range=(0.6, 1.2), max_chord_dev_m: float = 0.4) -> World:
+    """`world` with up to `count` more pedestrians, each walking towards a robot that drives `path`.
+
+    For every walker (while a pedestrian slot is free) a meeting point is drawn at 30-80 % of the
+    path's length and a walking speed from `speed_range` (ours); the walker starts on the path
+    further on, where it would have to set off to reach the meeting point when the robot does
+    (`path[i]` is the robot's position after i steps of `dt` s), and walks straight back along the
+    path towards it, 0-0.3 m to one side. The straight line may not leave the path by more than
+    `max_chord_dev_m` (past a bend the walker starts nearer, and so meets the robot earlier); a walker
+    that would start within 2.5 m of the path's start, or that has no room, is not added. Host NumPy,
+    seeded by `rng`; the walkers already there and everything else in `world` stay as they are.
+
+    Args:
+      world: one (unstacked) World.
+      path: (T, 2) positions of a drive in `world`, one per step.
+      count: walkers to add (at most the free pedestrian slots).
+      rng: NumPy generator (the walkers' draws).
+      dt: the path's step (s).
+    """
+    path = np.asarray(path, np.float64)
+    if path.ndim != 2 or path.shape[1] != 2:
+        raise InputError(f"path: (T, 2) positions, got shape {path.shape}")
+    valid = np.asarray(world.ped_valid).copy()
+    arrays = {k: np.asarray(getattr(world, k)).copy() for k in
+              ("ped_pos", "ped_vel", "ped_pref_vel", "ped_radius", "ped_height", "ped_rgb")}
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+    for _ in range(int(count)):
+        u, speed = rng.uniform(0.3, 0.8), rng.uniform(*speed_range)
+        side, radius, height = rng.uniform(-0.3, 0.3), rng.uniform(0.22, 0.28), rng.uniform(1.55, 1.85)
+        rgb = rng.uniform(30, 220, size=3) / 255.0
+        free = np.flatnonzero(~valid)
+        if not free.size or s[-1] <= 0.0:
+            break
+        i_m = int(np.searchsorted(s, u * s[-1]))
+        i_q = min(int(np.searchsorted(s, s[i_m] + speed * i_m * dt)), len(path) - 1)
+        while i_q > i_m + 1:  # the straight walk back must follow the path
+            a, b = path[i_q], path[i_m]
+            ab = b - a
+            t = np.clip((path[i_m:i_q] - a) @ ab / max(ab @ ab, 1e-12), 0.0, 1.0)
+            if np.max(np.hypot(*(path[i_m:i_q] - (a + t[:, None] * ab)).T)) <= max_chord_dev_m:
+                break
+            i_q -= 1
+        ab = path[i_m] - path[i_q]
+        dist = float(np.hypot(*ab))
+        if i_q <= i_m or dist < 1e-6:
+            continue
+        heading = ab / dist
+        start = path[i_q] + side * np.array([-heading[1], heading[0]])
+        if np.hypot(*(start - path[0])) < 2.5:
+            continue
+        j = int(free[0])
+        arrays["ped_pos"][j] = start
+        arrays["ped_vel"][j] = arrays["ped_pref_vel"][j] = speed * heading
+        arrays["ped_radius"][j], arrays["ped_height"][j], arrays["ped_rgb"][j] = radius, height, rgb
+        valid[j] = True
+    return world.replace(**{k: jnp.asarray(v, jnp.float32) for k, v in arrays.items()},
+                         ped_valid=jnp.asarray(valid))
