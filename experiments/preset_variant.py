@@ -8,6 +8,7 @@
 `--td3bc-alpha 0.1` sets every TD3-BC run's alpha (`PolicyTrainConfig.alpha`);
 `--start-jitter 0.4 0.25` starts each training drive up to 0.4 m and 0.25 rad off its world's start;
 `--oncoming-walkers 2` adds two walkers to each expert drive, towards the robot (`DriveConfig.oncoming_walkers`);
+`--steer-noise 0.5` makes the training drives' expert an unsteady driver (`DriveConfig.steer_noise`, rad/s);
 `--goal-clip 0` gives the policy, V and Q networks the goal's distance unclipped (`NetworkConfig.goal_clip_m`).
 Changes only what is asked (every other value is the preset's), records the changes in the run's
 `variant.json` and runs the whole pipeline into `--out` (resumable as `halo-jax benchmark` is: the
@@ -38,6 +39,8 @@ def _variant(p, a):
         drives["start_jitter_m"], drives["start_jitter_rad"] = a.start_jitter
     if a.oncoming_walkers is not None:
         drives["oncoming_walkers"] = a.oncoming_walkers
+    if a.steer_noise is not None:
+        drives["steer_noise"] = a.steer_noise
     if drives:
         p = dataclasses.replace(p, drives=dataclasses.replace(p.drives, **drives))
         changes.update({f"drives.{k}": v for k, v in drives.items()})
@@ -84,6 +87,8 @@ def _parser() -> OneLineParser:
                     help="DriveConfig.start_jitter_m and start_jitter_rad: each training drive's start jitter")
     ap.add_argument("--oncoming-walkers", type=int, default=None, metavar="N",
                     help="DriveConfig.oncoming_walkers: walkers added to each expert drive, towards the robot")
+    ap.add_argument("--steer-noise", type=float, default=None, metavar="RAD_S",
+                    help="DriveConfig.steer_noise: the training drives' expert steers this unsteadily")
     ap.add_argument("--goal-clip", type=float, default=None, metavar="M",
                     help="NetworkConfig.goal_clip_m: the networks read the goal's distance clipped at M m "
                     "(0: unclipped)")

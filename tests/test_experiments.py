@@ -33,6 +33,8 @@ def test_preset_variant_bad_input_is_one_line_exit_2(tmp_path, bad_input):
                          (["--start-jitter", "0.4", "--out", tmp_path / "o"], "--start-jitter"),
                          (["--oncoming-walkers", "-1", "--out", tmp_path / "o"], "drives.oncoming_walkers"),
                          (["--oncoming-walkers", "two", "--out", tmp_path / "o"], "--oncoming-walkers"),
+                         (["--steer-noise", "-0.5", "--out", tmp_path / "o"], "drives.steer_noise"),
+                         (["--steer-noise", "inf", "--out", tmp_path / "o"], "drives.steer_noise"),
                          (["--goal-clip", "-1", "--out", tmp_path / "o"], "goal_clip_m"),
                          (["--goal-clip", "nan", "--out", tmp_path / "o"], "goal_clip_m"),
                          (["--out", afile], str(afile))):
@@ -59,6 +61,9 @@ def test_preset_variant_changes_only_what_it_names(load_script):
     p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--oncoming-walkers", "2"]))
     assert changes == {"drives.oncoming_walkers": 2} and p.drives.oncoming_walkers == 2
     assert dataclasses.replace(p, drives=base.drives) == base and base.drives.oncoming_walkers == 0
+    p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--steer-noise", "0.5"]))
+    assert changes == {"drives.steer_noise": 0.5} and p.drives.steer_noise == 0.5
+    assert dataclasses.replace(p, drives=base.drives) == base and base.drives.steer_noise == 0.0
 
 
 def test_halo_dwa_influence_bad_input_is_one_line_exit_2(tmp_path, bad_input):

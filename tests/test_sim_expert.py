@@ -8,7 +8,8 @@ import pytest
 from halo_jax.robots import RobotConfig
 from halo_jax.sim import families as F
 from halo_jax.sim import world as W
-from halo_jax.sim.expert import cost_to_go, cut_danger_trace, danger_init, make_danger_policy, run_expert
+from halo_jax.sim.expert import (ExpertConfig, cost_to_go, cut_danger_trace, danger_init, make_danger_policy, run_expert,
+                                 steer_perturbation)
 from halo_jax.sim.loop import SimConfig, make_episode
 from halo_jax.sim.oracle import time_to_collision
 
@@ -75,6 +76,48 @@ def test_expert_reaches_the_goal_without_collision_in_every_training_family():
         t = np.asarray(w.terrain)[(p[:, 1] / cell).astype(int).clip(0, 191), (p[:, 0] / cell).astype(int).clip(0, 191)]
         assert np.mean(t == W.ROAD) < 0.1
         assert np.any(t == W.CROSSWALK)
+
+
+def test_steer_perturbation_is_an_ar1_process_of_the_asked_std_and_correlation():
+    """5000 steps from eps = 0: by hand, eps' = rho eps + sqrt(1 - rho^2) sigma n with rho =
+    exp(-dt / tau); its std is sigma and its lag-1 autocorrelation rho (sampling tolerances)."""
+    cfg = ExpertConfig(steer_noise=0.5, steer_noise_tau_s=1.0)
+
+    def step(c, _):
+        key, eps = steer_perturbation(*c, cfg, 0.2)
+        return (key, eps), eps
+
+    _, eps = jax.lax.scan(step, (jax.random.key(3), jnp.float32(0.0)), None, length=5000)
+    eps = np.asarray(eps, np.float64)[200:]  # past the start from 0
+    rho = math.exp(-0.2 / 1.0)
+    assert abs(eps.std() - 0.5) < 0.05
+    assert abs(np.corrcoef(eps[:-1], eps[1:])[0, 1] - rho) < 0.03
+    # One step by hand from the same key.
+    key, e1 = steer_perturbation(jax.random.key(5), jnp.float32(0.3), cfg, 0.2)
+    n = float(jax.random.normal(jax.random.split(jax.random.key(5))[1], ()))
+    np.testing.assert_allclose(float(e1), rho * 0.3 + math.sqrt(1 - rho ** 2) * 0.5 * n, rtol=1e-6)
+
+
+def test_unsteady_expert_wanders_steers_back_and_still_arrives():
+    """With `steer_noise` the expert's commands differ from the steady expert's in every family,
+    its path strays from the steady one (by less than 2 m anywhere), and every drive still reaches
+    the goal without collision; the same key drives the same way, `steer_noise` 0 is the steady expert."""
+    ws = W.stack_worlds([F.make_world(f, 7) for f in W.TRAIN_FAMILIES])
+    cfg = SimConfig(camera=None, dt=0.2, max_steps=200)
+    steady_final, steady = run_expert(ws, jax.random.key(0), ROBOT, cfg)
+    final, trace = run_expert(ws, jax.random.key(0), ROBOT, cfg, ExpertConfig(steer_noise=0.5))
+    assert np.asarray(final.reached).all() and not np.asarray(final.collided).any()
+    _, again = run_expert(ws, jax.random.key(0), ROBOT, cfg, ExpertConfig(steer_noise=0.5))
+    np.testing.assert_array_equal(np.asarray(again.action), np.asarray(trace.action))
+    act, act0 = np.asarray(trace.active), np.asarray(steady.active)
+    for k in range(len(W.TRAIN_FAMILIES)):
+        n = min(act[k].sum(), act0[k].sum())
+        dw = np.abs(np.asarray(trace.action)[k, :n, 1] - np.asarray(steady.action)[k, :n, 1])
+        assert dw.mean() > 0.05
+        a, b = np.asarray(trace.pose)[k, act[k], :2], np.asarray(steady.pose)[k, act0[k], :2]
+        stray = np.min(np.linalg.norm(a[:, None] - b[None], axis=-1), axis=1)
+        assert 0.05 < stray.max() < 2.0, stray.max()
+    assert ExpertConfig(steer_noise=0.0) == ExpertConfig()  # the same runner: the steady expert
 
 
 def test_danger_run_is_cut_before_the_collision():

@@ -253,7 +253,7 @@ def stage_simulate(ctx: BenchmarkContext) -> dict:
     """Expert and danger drives in the training families, each recorded as a ROS 1 Jackal bag."""
     import jax
 
-    from halo_jax.sim.expert import run_danger, run_expert
+    from halo_jax.sim.expert import ExpertConfig, run_danger, run_expert
     from halo_jax.sim.loop import SimConfig
     from halo_jax.sim.record import record_drive
     from halo_jax.sim.families import make_world, relight, time_of_day
@@ -269,6 +269,7 @@ def stage_simulate(ctx: BenchmarkContext) -> dict:
     plan = [("expert", d.families[i % len(d.families)], d.seed + i) for i in range(d.expert_drives)]
     plan += [("danger", d.families[j % len(d.families)], d.seed + 10_000 + j) for j in range(d.danger_drives)]
     hour = time_of_day if d.lighting == "varied" else (lambda seed: 0.0)
+    expert = ExpertConfig(steer_noise=float(d.steer_noise))
     drives = []
     with ctx.bar("simulate: drive", 2, "runs") as advance:
         for kind in ("expert", "danger"):
@@ -279,10 +280,10 @@ def stage_simulate(ctx: BenchmarkContext) -> dict:
             worlds = stack_worlds([_drive_world(d, robot, relight(make_world(fam, seed), hour(seed)), seed)
                                    for _, fam, seed in rows])
             if kind == "expert":
-                final, trace = run_expert(worlds, _key(p.seed, 2), robot, cfg)
+                final, trace = run_expert(worlds, _key(p.seed, 2), robot, cfg, expert)
                 if d.oncoming_walkers:
                     worlds = _with_oncoming_walkers(d, worlds, trace, [seed for _, _, seed in rows])
-                    final, trace = run_expert(worlds, _key(p.seed, 2), robot, cfg)
+                    final, trace = run_expert(worlds, _key(p.seed, 2), robot, cfg, expert)
                 n_keep = np.asarray(trace.active).sum(-1)
                 reached, collided = np.asarray(final.reached), np.asarray(final.collided)
             else:

@@ -80,6 +80,11 @@ class DriveConfig:
         the second drive is the one recorded (`halo_jax.sim.families.add_oncoming_walkers`, up to
         the world's free pedestrian slots; drawn from the drive's world seed). Ours: 0 (the
         families' own walkers only; docs/benchmark.md, "Training drives towards pedestrians").
+      steer_noise: the expert drives as an unsteady teleoperator whose yaw-rate commands wander
+        by this much (rad/s, the stationary std of a perturbation with a 1 s correlation time:
+        `halo_jax.sim.expert.ExpertConfig.steer_noise`); the commands it then gives, drifting
+        and steering back, are the ones recorded. Ours: 0 (a steady driver; docs/benchmark.md,
+        "Unsteady training drives").
     """
 
     families: tuple[str, ...] = ("sidewalk", "plaza", "corridor", "street")
@@ -94,6 +99,7 @@ class DriveConfig:
     start_jitter_m: float = 0.0
     start_jitter_rad: float = 0.0
     oncoming_walkers: int = 0
+    steer_noise: float = 0.0
 
     def __post_init__(self):
         if not (isinstance(self.oncoming_walkers, int) and not isinstance(self.oncoming_walkers, bool)
@@ -101,7 +107,7 @@ class DriveConfig:
             raise InputError(f"drives.oncoming_walkers: an integer >= 0, got {self.oncoming_walkers!r}")
         if self.lighting not in ("day", "varied"):
             raise InputError(f"drives.lighting: 'day' or 'varied', got {self.lighting!r}")
-        for name in ("start_jitter_m", "start_jitter_rad"):
+        for name in ("start_jitter_m", "start_jitter_rad", "steer_noise"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise InputError(f"drives.{name}: a finite number >= 0, got {v!r}")

@@ -33,7 +33,8 @@ from halo_jax.geometry import rollout_from_pose
 from halo_jax.robots import RobotConfig
 from halo_jax.sim.dynamics import _rect_circle_gap, footprint_clearance
 
-__all__ = ["ExpertConfig", "ExpertCarry", "plan_costs", "cost_to_go", "expert_init", "make_expert_policy", "run_expert", "run_danger",
+__all__ = ["ExpertConfig", "ExpertCarry", "plan_costs", "cost_to_go", "expert_init", "make_expert_policy",
+           "UnsteadyCarry", "unsteady_init", "steer_perturbation", "make_unsteady_expert_policy", "run_expert", "run_danger",
            "make_danger_policy", "danger_init", "cut_danger_trace"]
 
 _BLOCKED = 500.0  # traversal cost of an inflated obstacle cell (finite, so the field stays finite)
@@ -61,6 +62,12 @@ class ExpertConfig:
       margin_m: footprint margin against obstacles in the safety layer (m; default 0.05).
       ped_margin_m: footprint margin against pedestrians (m; default 0.2).
       goal_slow_m: start slowing down this far from the goal (m; default 1.5).
+      steer_noise: std of a perturbation added to the pure-pursuit yaw rate before the safety
+        layer (rad/s; default 0: a steady driver). Above 0 the expert is an unsteady
+        teleoperator whose commands wander (`make_unsteady_expert_policy`); the safety layer
+        still keeps every command clear, and pure pursuit steers back onto the path.
+      steer_noise_tau_s: correlation time of that perturbation (s; default 1.0: an AR(1)
+        process with factor exp(-dt / tau) per step).
     """
 
     plan_factor: int = 2
@@ -79,6 +86,8 @@ class ExpertConfig:
     margin_m: float = 0.05
     ped_margin_m: float = 0.2
     goal_slow_m: float = 1.5
+    steer_noise: float = 0.0
+    steer_noise_tau_s: float = 1.0
 
 
 @struct.dataclass
@@ -271,15 +280,58 @@ def _safety_layer(obs, nominal, carry: ExpertCarry, robot: RobotConfig, config: 
     return jnp.where(jnp.all(hits), jnp.zeros(2), cands[best])
 
 
+def _nominal(obs, carry: ExpertCarry, robot: RobotConfig, config: ExpertConfig):
+    """Pure pursuit of the plan's look-ahead point (the goal itself when it is nearer)."""
+    world = obs.privileged
+    target = lookahead_point(carry, obs.pose[:2], config.lookahead_m)
+    near_goal = jnp.linalg.norm(world.goal - obs.pose[:2]) < config.lookahead_m
+    target = jnp.where(near_goal, world.goal, target)
+    return pure_pursuit(obs.pose, target, world.goal, robot, config)
+
+
 def make_expert_policy(robot: RobotConfig, config: ExpertConfig = ExpertConfig(), dt: float = 0.1):
     """The expert as a closed-loop policy `(obs, ExpertCarry) -> (action, ExpertCarry)`."""
     def policy(obs, carry: ExpertCarry):
-        world = obs.privileged
-        target = lookahead_point(carry, obs.pose[:2], config.lookahead_m)
-        near_goal = jnp.linalg.norm(world.goal - obs.pose[:2]) < config.lookahead_m
-        target = jnp.where(near_goal, world.goal, target)
-        nominal = pure_pursuit(obs.pose, target, world.goal, robot, config)
-        return _safety_layer(obs, nominal, carry, robot, config, dt), carry
+        return _safety_layer(obs, _nominal(obs, carry, robot, config), carry, robot, config, dt), carry
+
+    return policy
+
+
+@struct.dataclass
+class UnsteadyCarry:
+    """An unsteady expert's carry: its plan, its PRNG key and the current steering perturbation."""
+
+    plan: ExpertCarry
+    key: jax.Array
+    eps: jnp.ndarray
+
+
+def unsteady_init(world, key, robot: RobotConfig, config: ExpertConfig) -> UnsteadyCarry:
+    """The unsteady expert's start: the plan of `world` (`expert_init`), no perturbation yet."""
+    return UnsteadyCarry(plan=expert_init(world, robot, config), key=key, eps=jnp.float32(0.0))
+
+
+def steer_perturbation(key, eps, config: ExpertConfig, dt: float):
+    """One step of the unsteady expert's yaw-rate perturbation: (next key, next eps)."""
+    rho = math.exp(-dt / config.steer_noise_tau_s)
+    key, sub = jax.random.split(key)
+    return key, rho * eps + math.sqrt(1.0 - rho * rho) * config.steer_noise * jax.random.normal(sub, ())
+
+
+def make_unsteady_expert_policy(robot: RobotConfig, config: ExpertConfig, dt: float = 0.1):
+    """The expert with `config.steer_noise`: `(obs, UnsteadyCarry) -> (action, UnsteadyCarry)`.
+
+    Each step the perturbation moves as eps' = rho eps + sqrt(1 - rho^2) steer_noise n, n ~ N(0, 1),
+    rho = exp(-dt / steer_noise_tau_s) (stationary std `steer_noise`); it is added to the
+    pure-pursuit yaw rate (clipped to the robot's limit) before the safety layer, which picks the
+    clear command nearest it.
+    """
+    def policy(obs, carry: UnsteadyCarry):
+        key, eps = steer_perturbation(carry.key, carry.eps, config, dt)
+        nominal = _nominal(obs, carry.plan, robot, config)
+        nominal = nominal.at[1].set(jnp.clip(nominal[1] + eps, -robot.w_max, robot.w_max))
+        action = _safety_layer(obs, nominal, carry.plan, robot, config, dt)
+        return action, carry.replace(key=key, eps=eps)
 
     return policy
 
@@ -374,11 +426,15 @@ def _expert_runner(robot, sim_config, config):
     """One compiled runner per (robot, sim config, expert config): repeated calls do not retrace."""
     from halo_jax.sim.loop import batched_episodes
 
-    policy = make_expert_policy(robot, config, sim_config.dt)
+    unsteady = config.steer_noise > 0
+    policy = (make_unsteady_expert_policy if unsteady else make_expert_policy)(robot, config, sim_config.dt)
     run = batched_episodes(lambda _: policy, sim_config)
 
     def all_trials(worlds, keys):
-        carries = jax.vmap(lambda w: expert_init(w, robot, config))(worlds)
+        if unsteady:  # the driver's own noise from a key of its own, the loop's keys as they are
+            carries = jax.vmap(lambda w, k: unsteady_init(w, jax.random.fold_in(k, 1), robot, config))(worlds, keys)
+        else:
+            carries = jax.vmap(lambda w: expert_init(w, robot, config))(worlds)
         final, trace, _ = run(worlds, carries, None, keys)
         return final, trace
 
