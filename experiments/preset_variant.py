@@ -9,7 +9,8 @@
 `--start-jitter 0.4 0.25` starts each training drive up to 0.4 m and 0.25 rad off its world's start;
 `--oncoming-walkers 2` adds two walkers to each expert drive, towards the robot (`DriveConfig.oncoming_walkers`);
 `--steer-noise 0.5` makes the training drives' expert an unsteady driver (`DriveConfig.steer_noise`, rad/s);
-`--goal-clip 0` gives the policy, V and Q networks the goal's distance unclipped (`NetworkConfig.goal_clip_m`).
+`--goal-clip 0` gives the policy, V and Q networks the goal's distance unclipped (`NetworkConfig.goal_clip_m`);
+`--pooling grid` lets them read the patches in their grid order instead of their mean (`NetworkConfig.pooling`).
 Changes only what is asked (every other value is the preset's), records the changes in the run's
 `variant.json` and runs the whole pipeline into `--out` (resumable as `halo-jax benchmark` is: the
 same command again skips the finished stages). For experiments that isolate one difference
@@ -68,6 +69,9 @@ def _variant(p, a):
     if a.goal_clip is not None:
         p = dataclasses.replace(p, networks=dataclasses.replace(p.networks, goal_clip_m=a.goal_clip))
         changes["networks.goal_clip_m"] = a.goal_clip
+    if a.pooling is not None:
+        p = dataclasses.replace(p, networks=dataclasses.replace(p.networks, pooling=a.pooling))
+        changes["networks.pooling"] = a.pooling
     return p, changes
 
 
@@ -92,6 +96,8 @@ def _parser() -> OneLineParser:
     ap.add_argument("--goal-clip", type=float, default=None, metavar="M",
                     help="NetworkConfig.goal_clip_m: the networks read the goal's distance clipped at M m "
                     "(0: unclipped)")
+    ap.add_argument("--pooling", choices=("mean", "grid"), default=None,
+                    help="NetworkConfig.pooling: how the policy, V and pooled-Q networks read the patches")
     ap.add_argument("--no-progress", action="store_true")
     return ap
 

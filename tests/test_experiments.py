@@ -35,6 +35,7 @@ def test_preset_variant_bad_input_is_one_line_exit_2(tmp_path, bad_input):
                          (["--oncoming-walkers", "two", "--out", tmp_path / "o"], "--oncoming-walkers"),
                          (["--steer-noise", "-0.5", "--out", tmp_path / "o"], "drives.steer_noise"),
                          (["--steer-noise", "inf", "--out", tmp_path / "o"], "drives.steer_noise"),
+                         (["--pooling", "max", "--out", tmp_path / "o"], "--pooling"),
                          (["--goal-clip", "-1", "--out", tmp_path / "o"], "goal_clip_m"),
                          (["--goal-clip", "nan", "--out", tmp_path / "o"], "goal_clip_m"),
                          (["--out", afile], str(afile))):
@@ -64,6 +65,9 @@ def test_preset_variant_changes_only_what_it_names(load_script):
     p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--steer-noise", "0.5"]))
     assert changes == {"drives.steer_noise": 0.5} and p.drives.steer_noise == 0.5
     assert dataclasses.replace(p, drives=base.drives) == base and base.drives.steer_noise == 0.0
+    p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--pooling", "grid"]))
+    assert changes == {"networks.pooling": "grid"} and p.networks.pooling == "grid"
+    assert dataclasses.replace(p, networks=base.networks) == base and base.networks.pooling == "mean"
 
 
 def test_halo_dwa_influence_bad_input_is_one_line_exit_2(tmp_path, bad_input):

@@ -198,6 +198,56 @@ def test_goal_distance_is_clipped_in_every_network_and_old_bundles_read_unclippe
             NetworkConfig(goal_clip_m=bad)
 
 
+def test_grid_pooling_keeps_the_layout_and_old_bundles_read_the_mean(tmp_path):
+    """`pooling = 'grid'` on a 4 x 4 patch grid with 4 cells a side: by hand (NumPy), each patch
+    through one shared linear map to grid_dim channels, flattened in patch order, ++ goal -> MLP;
+    swapping two patches moves the action, which the mean cannot see; a bundle round-trips, and
+    one written before the field reads 'mean'."""
+    import msgpack
+
+    from halo_jax.export import export_policy, load_policy, read_policy_bundle
+
+    cfg = NetworkConfig(trunk=TINY, hidden=(16,), pooling="grid", grid_dim=3)
+    pol = GaussianPolicy(cfg)
+    feats = jax.random.normal(jax.random.key(5), (4, 16, 8))
+    goal = jnp.asarray([[2.0, 0.3], [5.0, -1.0], [12.0, 3.0], [1.0, 0.0]])
+    params = pol.init(jax.random.key(6), feats, goal)
+    mean, _ = pol.apply(params, feats, goal)
+    p = jax.tree.map(np.asarray, params)["params"]
+    g = np.asarray(goal)
+    z = np.asarray(feats) @ p["patch_proj"]["kernel"] + p["patch_proj"]["bias"]  # (4, 16, 3)
+    h = np.concatenate([z.reshape(4, 48), np.minimum(g[:, :1], 10.0) / 10.0, np.cos(g[:, 1:]), np.sin(g[:, 1:])], -1)
+    h = np.maximum(h @ p["hidden_0"]["kernel"] + p["hidden_0"]["bias"], 0.0)
+    np.testing.assert_allclose(mean, np.tanh(h @ p["mean"]["kernel"] + p["mean"]["bias"]), rtol=1e-5, atol=1e-6)
+    swapped = feats.at[:, [0, 15]].set(feats[:, [15, 0]])  # the top-left and bottom-right patches
+    assert np.abs(np.asarray(pol.apply(params, swapped, goal)[0]) - np.asarray(mean)).max() > 1e-4
+    flat = dataclasses.replace(cfg, pooling="mean")
+    fp = GaussianPolicy(flat).init(jax.random.key(6), feats, goal)
+    assert "patch_proj" not in fp["params"]
+    mean_pol = GaussianPolicy(flat)
+    np.testing.assert_allclose(mean_pol.apply(fp, swapped, goal)[0], mean_pol.apply(fp, feats, goal)[0],
+                               rtol=1e-5, atol=1e-6)
+    # V and the pooled critic read the same grid.
+    crit = dataclasses.replace(POOLED, pooling="grid", grid_dim=3)
+    acts = jnp.zeros((4, 2, 2))
+    qp = PooledQNetwork(crit).init(jax.random.key(7), feats, goal, acts)
+    assert qp["params"]["patch_proj"]["kernel"].shape == (8, 3)
+    assert qp["params"]["hidden_0"]["kernel"].shape == (48 + 3 + 2, 32)
+    actor = load_policy(export_policy(tmp_path / "p.msgpack", params, cfg))
+    assert actor.network == cfg
+    np.testing.assert_allclose(actor.act(feats, goal), cfg.action_scale.denormalize(mean), rtol=1e-6, atol=1e-6)
+    old = export_policy(tmp_path / "old.msgpack", fp, flat)
+    raw = msgpack.unpackb(old.read_bytes(), raw=False)
+    del raw["network"]["pooling"], raw["network"]["grid_side"], raw["network"]["grid_dim"]
+    old.write_bytes(msgpack.packb(raw, use_bin_type=True))
+    assert read_policy_bundle(old)["network"].pooling == "mean"
+    for bad in (dict(pooling="max"), dict(grid_dim=0), dict(grid_side=0), dict(grid_side=True)):
+        with pytest.raises(ValueError, match="pooling|grid_dim|grid_side"):
+            NetworkConfig(**bad)
+    with pytest.raises(ValueError, match="square grid"):  # a 4 x 4 patch grid has no 3 x 3 cells
+        GaussianPolicy(dataclasses.replace(cfg, grid_side=3)).init(jax.random.key(6), feats, goal)
+
+
 def _regression_batch(n=64):
     """A contextual bandit: the reward is -(a - a*(s))^2 with a*(s) read from the features."""
     k = jax.random.split(jax.random.key(4), 2)
@@ -237,6 +287,17 @@ def test_network_bank_pools_once_for_pooled_critics():
     assert pooled.shape == (10, 1, 8) and pooled.dtype == jnp.float32
     trunk_cfg = NetworkConfig(trunk=TINY, hidden=(32, 32))
     assert network_bank(bank, trunk_cfg) is bank
+    # Grid pooling: the bank pooled once to the cells (by hand: the means of the 2 x 2 blocks of
+    # the 4 x 4 patch grid), and the networks read the pooled bank as the full one.
+    grid_cfg = dataclasses.replace(POOLED, pooling="grid", grid_side=2)
+    cells = network_bank(bank, grid_cfg)
+    b32 = np.asarray(bank, np.float32).reshape(10, 4, 4, 8)
+    want = np.stack([b32[:, r:r + 2, c:c + 2].mean((1, 2)) for r in (0, 2) for c in (0, 2)], 1)
+    np.testing.assert_allclose(cells, want, rtol=1e-6, atol=1e-6)
+    gpol = GaussianPolicy(grid_cfg)
+    gp = jax.jit(gpol.init)(jax.random.key(9), bank[:6], jnp.ones((6, 2)))
+    np.testing.assert_allclose(gpol.apply(gp, cells[:6], jnp.ones((6, 2)))[0],
+                               gpol.apply(gp, bank[:6], jnp.ones((6, 2)))[0], rtol=1e-5, atol=1e-6)
     data = {"frame": jnp.arange(10), "next_frame": jnp.arange(10), "goal": jnp.ones((10, 2)),
             "next_goal": jnp.ones((10, 2)), "action": jnp.zeros((10, 2)), "reward": jnp.zeros(10), "done": jnp.zeros(10)}
     nets = Networks(POOLED)

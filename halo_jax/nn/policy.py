@@ -1,6 +1,8 @@
 """Networks of the offline policies (paper appendix, "Policy Network"): policy, V and twin Q.
 
     policy  features (B, P, d_e) ──mean over P──▶ (B, d_e) ++ goal ──MLP──▶ tanh mean (B, 2), log_std (2,)
+            (with `NetworkConfig.pooling = 'grid'`, ours: ──block means──▶ (B, c, d_e) ──shared
+            Dense per cell──▶ (B, c, k) ──flattened in grid order──▶ (B, c k) in place of the mean)
     V       the same structure ──▶ scalar (B,)
     Q       the reward model's structure: features ──N_sa Transformer layers──▶ F (B, P, d);
             actions (B, A, 2) ──trajectory masks──▶ mask CNN ──▶ W (B, A, P);
@@ -30,6 +32,7 @@ and the IQL update 15% slower); see `halo_jax.rl.iql` for what is shared between
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import flax.linen as nn
 import jax
@@ -47,7 +50,9 @@ __all__ = [
     "PooledQNetwork",
     "CRITICS",
     "LOG_STDS",
+    "POOLINGS",
     "goal_embedding",
+    "grid_cells",
     "init_twin",
     "twin_q",
     "gaussian_log_prob",
@@ -88,6 +93,7 @@ class ActionScale:
 
 CRITICS = ("trunk", "pooled")
 LOG_STDS = ("param", "state")
+POOLINGS = ("mean", "grid")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,6 +126,18 @@ class NetworkConfig:
       log_std: the policy's log-std: 'param' (CORL's IQL: one learned vector, state-independent)
         or 'state' (paper appendix: the MLP "predicts the parameters of a Gaussian", a second
         linear output beside the mean).
+      pooling: how the policy, V and pooled-Q networks read the patches: 'mean' (paper appendix:
+        "patch embeddings F_t are averaged") or 'grid' (ours, a departure from the paper: the
+        square patch grid averaged down to `grid_side` x `grid_side` cells, each cell reduced
+        to `grid_dim` channels by one shared linear map, the cells kept in their order and
+        flattened, so the MLP sees where in the image each thing is). The mean of the paper's
+        DINOv2 tokens keeps some of the layout, since each token carries its context; the mean
+        of a per-patch encoder's tokens (the built-in `patchproj`) keeps almost none: left and
+        right look the same. Measured and not kept: on the demo's drives the grid's networks
+        overfit (docs/benchmark.md, "The networks read where things are").
+      grid_side: cells per side with `pooling = 'grid'` (ours: 4); the patch grid's side must be
+        a multiple of it (a grid already of that side is read as it is).
+      grid_dim: channels per cell with `pooling = 'grid'` (ours: 8).
     """
 
     trunk: RewardModelConfig = RewardModelConfig()
@@ -133,6 +151,9 @@ class NetworkConfig:
     action_scale: ActionScale = ActionScale()
     critic: str = "trunk"
     log_std: str = "param"
+    pooling: str = "mean"
+    grid_side: int = 4
+    grid_dim: int = 8
 
     def __post_init__(self):
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
@@ -140,6 +161,12 @@ class NetworkConfig:
             raise ValueError(f"NetworkConfig.critic: expected one of {', '.join(CRITICS)}, got {self.critic!r}")
         if self.log_std not in LOG_STDS:
             raise ValueError(f"NetworkConfig.log_std: expected one of {', '.join(LOG_STDS)}, got {self.log_std!r}")
+        if self.pooling not in POOLINGS:
+            raise ValueError(f"NetworkConfig.pooling: expected one of {', '.join(POOLINGS)}, got {self.pooling!r}")
+        for name in ("grid_side", "grid_dim"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
+                raise ValueError(f"NetworkConfig.{name}: expected an integer >= 1, got {v!r}")
         if not self.goal_clip_m >= 0:
             raise ValueError(f"NetworkConfig.goal_clip_m: expected a distance >= 0 (0: no clip), got {self.goal_clip_m}")
 
@@ -172,8 +199,27 @@ def _goal_input(goal, c: NetworkConfig):
     return goal_embedding(goal, c.goal_scale_m, c.goal_clip_m)
 
 
+def grid_cells(features, grid_side: int):
+    """(..., P, d) patch features of a square grid -> (..., grid_side**2, d): the mean of each
+    block of patches, the cells in row-major order (`NetworkConfig.pooling = 'grid'`)."""
+    p, d = features.shape[-2], features.shape[-1]
+    g = math.isqrt(p)
+    if g * g != p or g % grid_side:
+        raise ValueError(f"grid pooling: {p} patches are not a square grid whose side is a multiple of {grid_side}")
+    k = g // grid_side
+    x = features.reshape(features.shape[:-2] + (grid_side, k, grid_side, k, d))
+    return x.mean(axis=(-4, -2)).reshape(features.shape[:-2] + (grid_side * grid_side, d))
+
+
 def _pooled_input(features, goal, c: NetworkConfig):
-    pooled = jnp.mean(features.astype(jnp.float32), axis=-2)  # (B, d_e): uniform aggregation
+    """(B, P, d_e), (B, 2) -> the MLP's input. Called inside a module's compact method: with
+    `pooling = 'grid'` it adds that module's `patch_proj` layer."""
+    x = features.astype(jnp.float32)
+    if c.pooling == "grid":  # (B, cells, grid_dim) in cell order, flattened: the layout is kept
+        z = nn.Dense(c.grid_dim, name="patch_proj")(grid_cells(x, c.grid_side))
+        pooled = z.reshape(z.shape[:-2] + (z.shape[-2] * z.shape[-1],))
+    else:
+        pooled = jnp.mean(x, axis=-2)  # (B, d_e): uniform aggregation
     return jnp.concatenate([pooled, _goal_input(goal, c)], axis=-1)
 
 
@@ -270,7 +316,7 @@ class QNetwork(nn.Module):
 
 class PooledQNetwork(nn.Module):
     """Q(s, g, a) without the trunk (`NetworkConfig.critic = 'pooled'`, ours): the policy's MLP on
-    mean-pooled features ++ goal embedding ++ normalised action.
+    the pooled features (`NetworkConfig.pooling`) ++ goal embedding ++ normalised action.
 
     Same call as `QNetwork`: `apply(params, features (B, P, d_e), goal (B, 2), actions (B, A, 2),
     masks=None)` -> (B, A); masks are not read (the critic sees no trajectory). The pooled

@@ -77,14 +77,20 @@ def network_bank(bank, config: NetworkConfig, chunk: int = 1024):
     """The feature bank the networks need: with pooled critics every network reads only the mean
     over patches, so the bank is pooled once to (F, 1, d_e) float32 (the networks' mean of one
     patch is that patch: the same inputs up to float rounding, and the batches gather 1/P of the
-    bytes); with the trunk's critics the bank itself."""
+    bytes); with `NetworkConfig.pooling = 'grid'` likewise to the grid's cells (F, cells, d_e),
+    which the networks read as they are; with the trunk's critics the bank itself."""
     import numpy as np
+
+    from halo_jax.nn.policy import grid_cells
 
     if config.critic != "pooled":
         return bank
+    if config.pooling == "grid":
+        pool = lambda x: grid_cells(x, config.grid_side)  # noqa: E731
+    else:
+        pool = lambda x: jnp.mean(x, axis=-2, keepdims=True)  # noqa: E731
     bank = np.asarray(bank) if not isinstance(bank, jax.Array) else bank
-    parts = [jnp.mean(jnp.asarray(bank[i:i + chunk], jnp.float32), axis=-2, keepdims=True)
-             for i in range(0, bank.shape[0], chunk)]
+    parts = [pool(jnp.asarray(bank[i:i + chunk], jnp.float32)) for i in range(0, bank.shape[0], chunk)]
     return jnp.concatenate(parts, axis=0)
 
 
