@@ -118,6 +118,9 @@ def test_unsteady_expert_wanders_steers_back_and_still_arrives():
         stray = np.min(np.linalg.norm(a[:, None] - b[None], axis=-1), axis=1)
         assert 0.05 < stray.max() < 2.0, stray.max()
     assert ExpertConfig(steer_noise=0.0) == ExpertConfig()  # the same runner: the steady expert
+    for bad in (dict(steer_noise=-0.1), dict(steer_noise=float("nan")), dict(steer_noise_tau_s=0.0)):
+        with pytest.raises(ValueError, match="steer_noise"):
+            ExpertConfig(**bad)
 
 
 def test_danger_run_is_cut_before_the_collision():

@@ -89,6 +89,12 @@ class ExpertConfig:
     steer_noise: float = 0.0
     steer_noise_tau_s: float = 1.0
 
+    def __post_init__(self):
+        if not (math.isfinite(self.steer_noise) and self.steer_noise >= 0):
+            raise ValueError(f"ExpertConfig.steer_noise: a finite std >= 0 (rad/s), got {self.steer_noise}")
+        if not (math.isfinite(self.steer_noise_tau_s) and self.steer_noise_tau_s > 0):
+            raise ValueError(f"ExpertConfig.steer_noise_tau_s: a time > 0 (s), got {self.steer_noise_tau_s}")
+
 
 @struct.dataclass
 class ExpertCarry:
