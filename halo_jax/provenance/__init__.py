@@ -85,6 +85,8 @@ CLASS_LABELS: dict[str, Label] = {
     "DriveConfig.lighting": _ours("'varied': each outdoor drive at its own hour, day to night (the night end ours)"),
     "DriveConfig.start_jitter_m": _ours("0: every drive starts on its path's centre line"),
     "DriveConfig.start_jitter_rad": _ours("0: every drive starts aligned with its path"),
+    "DriveConfig.oncoming_walkers": _ours("0: the families' own walkers only (measured and not kept)"),
+    "DriveConfig.steer_noise": _ours("0: a steady expert (measured and not kept)"),
     # --- extraction
     "ExtractConfig.rate_hz": _ours("5 Hz frames, the control rate; a higher rate repeats frames"),
     "ExtractConfig.gap_s": _ours("a longer gap splits a segment"),
@@ -154,6 +156,9 @@ CLASS_LABELS: dict[str, Label] = {
                                    "so far evaluation goals stay within the training goals' range"),
     "NetworkConfig.q_action_input": _ours("the action also enters Q's head, besides its mask"),
     "NetworkConfig.critic": _paper(f"'trunk': the critics follow the reward model's structure; {POL}"),
+    "NetworkConfig.pooling": _paper("'mean': 'patch embeddings F_t are averaged' (appendix, Policy Network)"),
+    "NetworkConfig.grid_side": _ours("4 x 4 cells, read only with pooling 'grid' (measured and not kept)"),
+    "NetworkConfig.grid_dim": _ours("8 channels per cell, read only with pooling 'grid'"),
     "ActionScale.low": _ours("the Jackal preset's limits (v_min, -w_max)"),
     "ActionScale.high": _ours("the Jackal preset's limits (v_max, w_max)"),
     "PolicyTrainConfig.algo": _paper("IQL and TD3-BC, Sec. 5.1 and appendix Policy Training"),
