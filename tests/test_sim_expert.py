@@ -104,7 +104,7 @@ def test_unsteady_expert_wanders_steers_back_and_still_arrives():
     the goal without collision; the same key drives the same way, `steer_noise` 0 is the steady expert."""
     ws = W.stack_worlds([F.make_world(f, 7) for f in W.TRAIN_FAMILIES])
     cfg = SimConfig(camera=None, dt=0.2, max_steps=200)
-    steady_final, steady = run_expert(ws, jax.random.key(0), ROBOT, cfg)
+    _, steady = run_expert(ws, jax.random.key(0), ROBOT, cfg)
     final, trace = run_expert(ws, jax.random.key(0), ROBOT, cfg, ExpertConfig(steer_noise=0.5))
     assert np.asarray(final.reached).all() and not np.asarray(final.collided).any()
     _, again = run_expert(ws, jax.random.key(0), ROBOT, cfg, ExpertConfig(steer_noise=0.5))
