@@ -36,19 +36,14 @@ LAST_TRAINING_STAGE = STAGES[STAGES.index("evaluate") - 1]
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
-    """The tiny preset's run, in two calls: the training stages with the suite's fast-compiling
-    XLA settings, then evaluate and report (a resume) with XLA's optimisations on, as
-    `xla_optimized` does: the closed loops run far longer than they compile (the evaluate stage
-    took 144 process CPU s unoptimised, 108 optimised)."""
+    """The tiny preset's run, in two calls: the training stages, then evaluate and report (a
+    resume), all with the suite's fast-compiling XLA settings: its closed loops are short enough
+    that XLA's optimisations would cost more compiling than they save running (tests/README.md
+    gives the figures)."""
     out = tmp_path_factory.mktemp("bench") / "run"
     lines: list[str] = []
     run_benchmark(get_preset("tiny"), out, progress=False, log=lines.append, stop_after=LAST_TRAINING_STAGE)
-    old = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", False)
-    try:
-        manifest = run_benchmark(get_preset("tiny"), out, progress=False, log=lines.append)
-    finally:
-        jax.config.update("jax_disable_most_optimizations", old)
+    manifest = run_benchmark(get_preset("tiny"), out, progress=False, log=lines.append)
     return out, manifest, lines
 
 
