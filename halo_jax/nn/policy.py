@@ -157,12 +157,10 @@ class NetworkConfig:
 
     def __post_init__(self):
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
-        if self.critic not in CRITICS:
-            raise ValueError(f"NetworkConfig.critic: expected one of {', '.join(CRITICS)}, got {self.critic!r}")
-        if self.log_std not in LOG_STDS:
-            raise ValueError(f"NetworkConfig.log_std: expected one of {', '.join(LOG_STDS)}, got {self.log_std!r}")
-        if self.pooling not in POOLINGS:
-            raise ValueError(f"NetworkConfig.pooling: expected one of {', '.join(POOLINGS)}, got {self.pooling!r}")
+        for name, choices in (("critic", CRITICS), ("log_std", LOG_STDS), ("pooling", POOLINGS)):
+            v = getattr(self, name)
+            if v not in choices:
+                raise ValueError(f"NetworkConfig.{name}: expected one of {', '.join(choices)}, got {v!r}")
         for name in ("grid_side", "grid_dim"):
             v = getattr(self, name)
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
