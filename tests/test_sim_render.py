@@ -216,6 +216,9 @@ def test_sensor_noise_only_where_the_world_has_noise():
     one = jax.jit(lambda w, p, k: render(w, p, cam, k))
     np.testing.assert_array_equal(np.asarray(one(clean, pose, jax.random.key(3))), keyless)
     alone = np.asarray(one(noisy, pose, jax.random.key(4)))
+    # Called outside a trace, render runs its own compiled frame: the same pixels.
+    np.testing.assert_array_equal(np.asarray(render(clean, pose, cam)), keyless)
+    np.testing.assert_array_equal(np.asarray(render(noisy, pose, cam, jax.random.key(4))), alone)
     diff = alone.astype(int) - keyless.astype(int)
     assert np.mean(diff != 0) > 0.5 and 4.0 < diff.std() < 20.0  # N(0, 0.05) x 255 = 12.75, clipped
     both = W.stack_worlds([clean, noisy])

@@ -378,11 +378,17 @@ def _render_fn(camera: CameraConfig, config: RenderConfig, noisy: bool):
     return _map_when_batched(one)
 
 
+@functools.lru_cache(maxsize=64)
+def _render_jit(camera: CameraConfig, config: RenderConfig, noisy: bool):
+    return jax.jit(_render_fn(camera, config, noisy))
+
+
 def render(world, pose, camera: CameraConfig, key=None, config: RenderConfig = RenderConfig(), *, skip=None):
     """Render the robot camera's view of `world` from robot pose `pose`.
 
     Under `vmap` the frames are rendered one after another (`lax.map`), which on a CPU is faster
-    than one wide program and gives the same pixels.
+    than one wide program and gives the same pixels. Called outside a trace it runs one compiled
+    program per camera, config, noise and world shapes, kept for the next call.
 
     Args:
       world: a `World` (pedestrians where they are now).
@@ -398,7 +404,12 @@ def render(world, pose, camera: CameraConfig, key=None, config: RenderConfig = R
     pose = jnp.asarray(pose, jnp.float32)
     skip = jnp.bool_(False) if skip is None else jnp.asarray(skip, bool)
     noisy = key is not None
-    return _render_fn(camera, config, noisy)(world, pose, key if noisy else jax.random.key(0), skip)
+    args = (world, pose, key if noisy else jax.random.key(0), skip)
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(args)):
+        return _render_fn(camera, config, noisy)(*args)
+    # Called outside a trace: the compiled frame, once per camera, config and world shapes (run
+    # eagerly, the branch would be compiled anew for every frame: its closures are new objects).
+    return _render_jit(camera, config, noisy)(*args)
 
 
 def _render(world, pose, camera: CameraConfig, key=None, config: RenderConfig = RenderConfig()):
