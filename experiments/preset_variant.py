@@ -10,7 +10,8 @@
 `--oncoming-walkers 2` adds two walkers to each expert drive, towards the robot (`DriveConfig.oncoming_walkers`);
 `--steer-noise 0.5` makes the training drives' expert an unsteady driver (`DriveConfig.steer_noise`, rad/s);
 `--goal-clip 0` gives the policy, V and Q networks the goal's distance unclipped (`NetworkConfig.goal_clip_m`);
-`--pooling grid` lets them read the patches in their grid order instead of their mean (`NetworkConfig.pooling`).
+`--pooling grid` lets them read the patches in their grid order instead of their mean (`NetworkConfig.pooling`);
+`--grid-side 2` sets how many cells per side that grid keeps (`NetworkConfig.grid_side`).
 Changes only what is asked (every other value is the preset's), records the changes in the run's
 `variant.json` and runs the whole pipeline into `--out` (resumable as `halo-jax benchmark` is: the
 same command again skips the finished stages). For experiments that isolate one difference
@@ -72,6 +73,9 @@ def _variant(p, a):
     if a.pooling is not None:
         p = dataclasses.replace(p, networks=dataclasses.replace(p.networks, pooling=a.pooling))
         changes["networks.pooling"] = a.pooling
+    if a.grid_side is not None:
+        p = dataclasses.replace(p, networks=dataclasses.replace(p.networks, grid_side=a.grid_side))
+        changes["networks.grid_side"] = a.grid_side
     return p, changes
 
 
@@ -98,6 +102,8 @@ def _parser() -> OneLineParser:
                     "(0: unclipped)")
     ap.add_argument("--pooling", choices=("mean", "grid"), default=None,
                     help="NetworkConfig.pooling: how the policy, V and pooled-Q networks read the patches")
+    ap.add_argument("--grid-side", type=count, default=None, metavar="N",
+                    help="NetworkConfig.grid_side: cells per side of the grid with --pooling grid")
     ap.add_argument("--no-progress", action="store_true")
     return ap
 

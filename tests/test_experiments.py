@@ -36,6 +36,7 @@ def test_preset_variant_bad_input_is_one_line_exit_2(tmp_path, bad_input):
                          (["--steer-noise", "-0.5", "--out", tmp_path / "o"], "drives.steer_noise"),
                          (["--steer-noise", "inf", "--out", tmp_path / "o"], "drives.steer_noise"),
                          (["--pooling", "max", "--out", tmp_path / "o"], "--pooling"),
+                         (["--grid-side", "0", "--out", tmp_path / "o"], "--grid-side"),
                          (["--goal-clip", "-1", "--out", tmp_path / "o"], "goal_clip_m"),
                          (["--goal-clip", "nan", "--out", tmp_path / "o"], "goal_clip_m"),
                          (["--out", afile], str(afile))):
@@ -68,6 +69,9 @@ def test_preset_variant_changes_only_what_it_names(load_script):
     p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--pooling", "grid"]))
     assert changes == {"networks.pooling": "grid"} and p.networks.pooling == "grid"
     assert dataclasses.replace(p, networks=base.networks) == base and base.networks.pooling == "mean"
+    p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--pooling", "grid", "--grid-side", "2"]))
+    assert changes == {"networks.pooling": "grid", "networks.grid_side": 2} and p.networks.grid_side == 2
+    assert dataclasses.replace(p, networks=base.networks) == base and base.networks.grid_side == 4
 
 
 def test_halo_dwa_influence_bad_input_is_one_line_exit_2(tmp_path, bad_input):
