@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 
 from halo_jax.geometry import CameraConfig
+from halo_jax.viz.curves import plot_policy_curves
 from halo_jax.viz.report import save_reward_heatmap, save_trajectory_plots
 from halo_jax.viz.reward_frames import reward_frames_figure
 from halo_jax.viz.trajectories import draw_trajectories, pixel_paths, save_png
@@ -71,3 +72,22 @@ def test_reward_frames_figure_has_two_panels_per_frame():
     import matplotlib.pyplot as plt
 
     plt.close(fig)
+
+
+def test_policy_curves_draw_only_what_the_run_logs(tmp_path):
+    """BC logs no critic or value loss, TD3-BC no value loss: no empty panels for them."""
+    def history(keys):
+        return [{"seed": s, "step": t, **{k: 1.0 / t for k in keys}} for s in (0, 1) for t in (2, 4, 6)]
+
+    val = ["val/action_error", "val/frechet"]
+    iql = plot_policy_curves(history(["critic/loss", "value/loss", "actor/loss", *val]), tmp_path / "i.png", "iql")
+    assert iql == ["IQL train critic/loss", "IQL train value/loss", "IQL train actor/loss",
+                   "IQL validation val/action_error", "IQL validation val/frechet"]
+    td3 = plot_policy_curves(history(["critic/loss", "actor/loss", *val]), tmp_path / "t.png", "td3bc")
+    assert td3 == ["TD3BC train critic/loss", "TD3BC train actor/loss", "TD3BC validation val/action_error",
+                   "TD3BC validation val/frechet"]
+    bc = plot_policy_curves(history(["actor/loss", "val/action_error"]), tmp_path / "b.png", "bc")
+    assert bc == ["BC train actor/loss", "BC validation val/action_error"]
+    for name in ("i.png", "t.png", "b.png"):
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert plot_policy_curves([], tmp_path / "none.png", "bc") == [] and not (tmp_path / "none.png").exists()

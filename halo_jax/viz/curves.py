@@ -63,17 +63,25 @@ def plot_reward_curves(history: list[dict], path, stage_starts=()) -> None:
     save_figure(fig, path, dpi=90)
 
 
-def plot_policy_curves(history: list[dict], path, algo: str) -> None:
+POLICY_TRAIN_KEYS = ("critic/loss", "value/loss", "actor/loss")
+POLICY_VAL_KEYS = ("val/action_error", "val/frechet")
+
+
+def plot_policy_curves(history: list[dict], path, algo: str) -> list[str]:
     """The paper's IQL / TD3-BC figures: training losses (faded raw values, a rolling mean of 20
-    logged points) and validation curves (rolling mean of 5), one line per seed."""
+    logged points) and validation curves (rolling mean of 5), one line per seed. A panel is drawn
+    only for a quantity the history logs (behaviour cloning has no critic and no value network;
+    TD3-BC no value network). Returns the panels' titles, training row first."""
     if not history:
-        return
+        return []
     plt = _pyplot()
-    train_keys = ["critic/loss", "value/loss", "actor/loss"] if algo == "iql" else ["critic/loss", "actor/loss"]
-    val_keys = ["val/action_error", "val/frechet"]
+    logged = {k for h in history for k in h}
+    train_keys = [k for k in POLICY_TRAIN_KEYS if k in logged]
+    val_keys = [k for k in POLICY_VAL_KEYS if k in logged]
     seeds = sorted({h["seed"] for h in history})
-    cols = max(len(train_keys), 2)
+    cols = max(len(train_keys), len(val_keys), 2)
     fig, axes = plt.subplots(2, cols, figsize=(4.3 * cols, 6.5))
+    titles = []
     for row, keys, kind, window in ((0, train_keys, "train", 20), (1, val_keys, "validation", 5)):
         for ax, key in zip(axes[row], keys):
             for s in seeds:
@@ -82,7 +90,8 @@ def plot_policy_curves(history: list[dict], path, algo: str) -> None:
                 y = [np.nan if h[key] is None else h[key] for h in rows]
                 line, = ax.plot(x, y, alpha=0.25)
                 ax.plot(x, rolling_mean(y, window), color=line.get_color(), label=f"seed {s}")
-            ax.set_title(f"{algo.upper()} {kind} {key}")
+            titles.append(f"{algo.upper()} {kind} {key}")
+            ax.set_title(titles[-1])
             ax.set_xlabel("update")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7)
@@ -90,3 +99,4 @@ def plot_policy_curves(history: list[dict], path, algo: str) -> None:
             ax.axis("off")
     fig.tight_layout()
     save_figure(fig, path, dpi=90)
+    return titles
