@@ -68,8 +68,9 @@ POLICY_VAL_KEYS = ("val/action_error", "val/frechet")
 
 
 def plot_policy_curves(history: list[dict], path, algo: str) -> list[str]:
-    """The paper's IQL / TD3-BC figures: training losses (faded raw values, a rolling mean of 20
-    logged points) and validation curves (rolling mean of 5), one line per seed. A panel is drawn
+    """The paper's IQL / TD3-BC figures: training losses (faded raw values, a rolling mean of up to
+    20 logged points) and validation curves (up to 5), one line per seed; the window is at most a
+    tenth of a seed's points, so a short run's line follows its values. A panel is drawn
     only for a quantity the history logs (behaviour cloning has no critic and no value network;
     TD3-BC no value network). Returns the panels' titles, training row first."""
     if not history:
@@ -89,7 +90,8 @@ def plot_policy_curves(history: list[dict], path, algo: str) -> list[str]:
                 x = [h["step"] for h in rows]
                 y = [np.nan if h[key] is None else h[key] for h in rows]
                 line, = ax.plot(x, y, alpha=0.25)
-                ax.plot(x, rolling_mean(y, window), color=line.get_color(), label=f"seed {s}")
+                ax.plot(x, rolling_mean(y, max(1, min(window, len(y) // 10))), color=line.get_color(),
+                        label=f"seed {s}")
             titles.append(f"{algo.upper()} {kind} {key}")
             ax.set_title(titles[-1])
             ax.set_xlabel("update")
