@@ -90,6 +90,10 @@ def scene():
 
 def test_geometry_matches_ray_caster(scene):
     world, depth, surface = scene
+    # Called outside a trace, render_geometry runs its own compiled frame: the same geometry.
+    eager_d, eager_s = render_geometry(world, jnp.asarray(POSE, jnp.float32), CAM)
+    np.testing.assert_array_equal(np.asarray(eager_d), depth)
+    np.testing.assert_array_equal(np.asarray(eager_s), surface)
     ref_d, ref_c = _reference(world, POSE, CAM)
     assert depth.shape == surface.shape == (56, 56) and depth.dtype == np.float32 and surface.dtype == np.int32
     # Every class of the scene shows up (the test is not vacuous).

@@ -347,7 +347,8 @@ def _map_when_batched(fn):
     stay in cache; vmapped over 30 trials they are tens of MB each and the renderer becomes
     memory-bound (measured in docs/sim.md). Each element computes exactly what the unbatched
     call computes, so the images are the same bit for bit. Unbatched arguments (e.g. a world
-    shared by a drive's poses) are closed over, not copied per element."""
+    shared by a drive's poses) are closed over, not copied per element. Called outside a trace,
+    `fn` runs compiled (`jax.jit`, kept per argument shapes)."""
     f = jax.custom_batching.custom_vmap(fn)
 
     @f.def_vmap
@@ -364,7 +365,17 @@ def _map_when_batched(fn):
         out = jax.lax.map(one, [x for x, b in zip(flat, flags) if b])
         return out, jax.tree.map(lambda _: True, out)
 
-    return f
+    compiled = jax.jit(f)
+
+    def call(*args):
+        # Inside a trace: traced as it is (the enclosing program's own). Outside one: the
+        # compiled frame, kept per argument shapes (run op by op, a `lax.cond` in `fn` would be
+        # compiled anew on every call: its branch closures are new objects each time).
+        if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(args)):
+            return f(*args)
+        return compiled(*args)
+
+    return call
 
 
 @functools.lru_cache(maxsize=64)
@@ -376,11 +387,6 @@ def _render_fn(camera: CameraConfig, config: RenderConfig, noisy: bool):
                             lambda: _render(world, pose, camera, key if noisy else None, config))
 
     return _map_when_batched(one)
-
-
-@functools.lru_cache(maxsize=64)
-def _render_jit(camera: CameraConfig, config: RenderConfig, noisy: bool):
-    return jax.jit(_render_fn(camera, config, noisy))
 
 
 def render(world, pose, camera: CameraConfig, key=None, config: RenderConfig = RenderConfig(), *, skip=None):
@@ -404,12 +410,7 @@ def render(world, pose, camera: CameraConfig, key=None, config: RenderConfig = R
     pose = jnp.asarray(pose, jnp.float32)
     skip = jnp.bool_(False) if skip is None else jnp.asarray(skip, bool)
     noisy = key is not None
-    args = (world, pose, key if noisy else jax.random.key(0), skip)
-    if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(args)):
-        return _render_fn(camera, config, noisy)(*args)
-    # Called outside a trace: the compiled frame, once per camera, config and world shapes (run
-    # eagerly, the branch would be compiled anew for every frame: its closures are new objects).
-    return _render_jit(camera, config, noisy)(*args)
+    return _render_fn(camera, config, noisy)(world, pose, key if noisy else jax.random.key(0), skip)
 
 
 def _render(world, pose, camera: CameraConfig, key=None, config: RenderConfig = RenderConfig()):
@@ -524,6 +525,7 @@ def render_geometry(world, pose, camera: CameraConfig, config: RenderConfig = Re
       depth (H, W) float32: distance from the optical centre to that surface (m; inf for sky);
       surface (H, W) int32 class ids.
     `skip` (optional traced bool): True returns an all-sky frame without tracing (as `render`).
+    Called outside a trace it runs one compiled program per camera, config and world shapes.
     """
     skip = jnp.bool_(False) if skip is None else jnp.asarray(skip, bool)
     return _geometry_fn(camera, config)(world, jnp.asarray(pose, jnp.float32), skip)
