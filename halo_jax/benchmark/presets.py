@@ -425,16 +425,22 @@ def _demo() -> BenchmarkPreset:
 
 
 def _standard() -> BenchmarkPreset:
-    """The demo's encoder, networks and reward training with 1.5x the drives, twice the policy
-    updates, 10 trials per seed and scenario, S = 5 on both robots and the whole ladder (all ours)."""
+    """The demo's encoder and networks with 4x the drives, the demo's reward schedule in 5 epochs
+    of them, twice the policy updates, 10 trials per seed and scenario, S = 5 on both robots and
+    the whole ladder (all ours)."""
     demo = _demo()
     loop = dict(steps=3000, batch_size=256, updates_per_call=100, eval_every=500, checkpoint_every=1500)
     return dataclasses.replace(
         demo, name="standard", seeds=5, ladder=LADDER,
-        drives=dataclasses.replace(demo.drives, expert_drives=24, danger_drives=12),
-        # The demo's 12 reward epochs (the warm-up and one cosine cycle). 22 (two cycles) took the
-        # two reward stages 21 of the run's 63.5 min, for a mean validation top-1 of 0.608 against
-        # 0.601 after 12 (the same five seeds and drives; docs/benchmark.md).
+        # 4x the demo's drives: more drives were the one change that lowered every network's
+        # held-out action error (24 + 12 -> 64 + 32 drives: 0.135-0.164 -> 0.119-0.141), and they
+        # lifted every IQL and TD3-BC row in low light on the Husky (docs/benchmark.md).
+        drives=dataclasses.replace(demo.drives, expert_drives=64, danger_drives=32),
+        # 5 epochs of the ~8,300 training frames in batches of 16 are ~2,600 updates, as 12 epochs
+        # of 24 + 12 drives' ~3,400 frames were: the warm-up (1 epoch) and one cosine cycle (4), so
+        # the two reward stages cost what they did on fewer drives (docs/benchmark.md).
+        reward=dataclasses.replace(demo.reward, epochs=5, warmup_epochs=1, t0_epochs=4, patience_epochs=5,
+                                   plot_every=5),
         iql=PolicyTrainConfig(algo="iql", **loop),
         td3bc=PolicyTrainConfig(algo="td3bc", alpha=TD3BC_ALPHA, **loop),
         eval=dataclasses.replace(demo.eval, trials=10, robots=("husky", "jackal"), other_robot_seeds=None),
