@@ -11,7 +11,9 @@
 `--steer-noise 0.5` makes the training drives' expert an unsteady driver (`DriveConfig.steer_noise`, rad/s);
 `--goal-clip 0` gives the policy, V and Q networks the goal's distance unclipped (`NetworkConfig.goal_clip_m`);
 `--pooling grid` lets them read the patches in their grid order instead of their mean (`NetworkConfig.pooling`);
-`--grid-side 2` sets how many cells per side that grid keeps (`NetworkConfig.grid_side`).
+`--grid-side 2` sets how many cells per side that grid keeps (`NetworkConfig.grid_side`);
+`--reward-schedule 12 2 10` trains the reward models 12 epochs: a 2-epoch warm-up, then a 10-epoch
+cosine cycle (the standard preset's schedule on its previous 24 + 12 drives).
 Changes only what is asked (every other value is the preset's), records the changes in the run's
 `variant.json` and runs the whole pipeline into `--out` (resumable as `halo-jax benchmark` is: the
 same command again skips the finished stages). For experiments that isolate one difference
@@ -64,9 +66,20 @@ def _variant(p, a):
         p = dataclasses.replace(p, encoder=a.encoder, reward=dataclasses.replace(p.reward, model=model),
                                 networks=dataclasses.replace(p.networks, trunk=trunk))
         changes["encoder"] = a.encoder
+    if a.reward_epochs and a.reward_schedule:
+        raise InputError("--reward-epochs: give it or --reward-schedule, not both")
     if a.reward_epochs:
         p = dataclasses.replace(p, reward=dataclasses.replace(p.reward, epochs=a.reward_epochs))
         changes["reward.epochs"] = a.reward_epochs
+    if a.reward_schedule:
+        epochs, warmup, cycle = a.reward_schedule
+        if warmup >= epochs or cycle < 1:
+            raise InputError(f"--reward-schedule: expected a warm-up shorter than the epochs and a cycle of at "
+                             f"least 1 epoch, got {epochs} {warmup} {cycle}")
+        sched = {"epochs": epochs, "warmup_epochs": warmup, "t0_epochs": cycle, "patience_epochs": epochs,
+                 "plot_every": epochs}
+        p = dataclasses.replace(p, reward=dataclasses.replace(p.reward, **sched))
+        changes.update({f"reward.{k}": v for k, v in sched.items()})
     if a.goal_clip is not None:
         p = dataclasses.replace(p, networks=dataclasses.replace(p.networks, goal_clip_m=a.goal_clip))
         changes["networks.goal_clip_m"] = a.goal_clip
@@ -79,6 +92,19 @@ def _variant(p, a):
     return p, changes
 
 
+def _schedule_part(text: str) -> int:
+    """An epoch count of --reward-schedule: a whole number >= 0 (the warm-up may be 0)."""
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number of epochs, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number of epochs >= 0, got {text!r}")
+    return value
+
+
 def _parser() -> OneLineParser:
     ap = OneLineParser(prog="preset_variant.py", description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="demo")
@@ -88,6 +114,9 @@ def _parser() -> OneLineParser:
     ap.add_argument("--policy-steps", type=count, default=None, help="the IQL and TD3-BC runs' updates")
     ap.add_argument("--td3bc-alpha", type=float, default=None, help="the TD3-BC runs' alpha (PolicyTrainConfig.alpha)")
     ap.add_argument("--reward-epochs", type=count, default=None, help="RewardTrainConfig.epochs")
+    ap.add_argument("--reward-schedule", type=_schedule_part, nargs=3, metavar=("EPOCHS", "WARMUP", "CYCLE"),
+                    default=None, help="the reward models' epochs, warm-up epochs and first cosine cycle "
+                    "(RewardTrainConfig.epochs, warmup_epochs, t0_epochs; patience_epochs and plot_every = EPOCHS)")
     ap.add_argument("--encoder", default=None, help="a built-in patchproj encoder (halo_jax.nn.encoders), for "
                     "the features, the reward model's and the policies' configs alike")
     ap.add_argument("--lighting", choices=("day", "varied"), default=None, help="DriveConfig.lighting")

@@ -39,6 +39,12 @@ def test_preset_variant_bad_input_is_one_line_exit_2(tmp_path, bad_input):
                          (["--grid-side", "0", "--out", tmp_path / "o"], "--grid-side"),
                          (["--goal-clip", "-1", "--out", tmp_path / "o"], "goal_clip_m"),
                          (["--goal-clip", "nan", "--out", tmp_path / "o"], "goal_clip_m"),
+                         (["--reward-schedule", "5", "1", "--out", tmp_path / "o"], "--reward-schedule"),
+                         (["--reward-schedule", "5", "-1", "4", "--out", tmp_path / "o"], "--reward-schedule"),
+                         (["--reward-schedule", "5", "5", "4", "--out", tmp_path / "o"], "--reward-schedule"),
+                         (["--reward-schedule", "5", "1", "0", "--out", tmp_path / "o"], "--reward-schedule"),
+                         (["--reward-schedule", "5", "1", "4", "--reward-epochs", "3", "--out", tmp_path / "o"],
+                          "--reward-epochs"),
                          (["--out", afile], str(afile))):
         bad_input.check(args, script="experiments/preset_variant.py", inputs=[afile], outputs=[tmp_path / "o"],
                         match=re.escape(needle))
@@ -72,6 +78,15 @@ def test_preset_variant_changes_only_what_it_names(load_script):
     p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--pooling", "grid", "--grid-side", "2"]))
     assert changes == {"networks.pooling": "grid", "networks.grid_side": 2} and p.networks.grid_side == 2
     assert dataclasses.replace(p, networks=base.networks) == base and base.networks.grid_side == 4
+    # The standard's schedule on its previous 24 + 12 drives, back from the preset's 5 epochs.
+    std = get_preset("standard")
+    p, changes = mod._variant(std, mod._parser().parse_args(["--out", "o", "--reward-schedule", "12", "2", "10"]))
+    assert changes == {"reward.epochs": 12, "reward.warmup_epochs": 2, "reward.t0_epochs": 10,
+                       "reward.patience_epochs": 12, "reward.plot_every": 12}
+    assert (std.reward.epochs, std.reward.warmup_epochs, std.reward.t0_epochs) == (5, 1, 4)
+    assert p.reward == dataclasses.replace(std.reward, epochs=12, warmup_epochs=2, t0_epochs=10, patience_epochs=12,
+                                           plot_every=12)
+    assert dataclasses.replace(p, reward=std.reward) == std
 
 
 def test_halo_dwa_influence_bad_input_is_one_line_exit_2(tmp_path, bad_input):
