@@ -425,9 +425,9 @@ def _demo() -> BenchmarkPreset:
 
 
 def _standard() -> BenchmarkPreset:
-    """The demo's encoder and networks with 4x the drives, the demo's reward schedule in 5 epochs
-    of them, twice the policy updates, 10 trials per seed and scenario, S = 5 on both robots and
-    the whole ladder (all ours)."""
+    """The demo's encoder and networks with 4x its drives, 5 reward epochs of them (the updates
+    12 epochs of 24 + 12 drives made), twice the policy updates, 10 trials per seed and
+    scenario, S = 5 on both robots and the whole ladder (all ours)."""
     demo = _demo()
     loop = dict(steps=3000, batch_size=256, updates_per_call=100, eval_every=500, checkpoint_every=1500)
     return dataclasses.replace(
