@@ -28,7 +28,7 @@ import json
 import sys
 from pathlib import Path
 
-from halo_jax.errors import OneLineParser, count
+from halo_jax.errors import OneLineParser, count, non_negative
 
 
 def _variant(p, a):
@@ -92,19 +92,6 @@ def _variant(p, a):
     return p, changes
 
 
-def _schedule_part(text: str) -> int:
-    """An epoch count of --reward-schedule: a whole number >= 0 (the warm-up may be 0)."""
-    import argparse
-
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number of epochs, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a whole number of epochs >= 0, got {text!r}")
-    return value
-
-
 def _parser() -> OneLineParser:
     ap = OneLineParser(prog="preset_variant.py", description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="demo")
@@ -114,7 +101,7 @@ def _parser() -> OneLineParser:
     ap.add_argument("--policy-steps", type=count, default=None, help="the IQL and TD3-BC runs' updates")
     ap.add_argument("--td3bc-alpha", type=float, default=None, help="the TD3-BC runs' alpha (PolicyTrainConfig.alpha)")
     ap.add_argument("--reward-epochs", type=count, default=None, help="RewardTrainConfig.epochs")
-    ap.add_argument("--reward-schedule", type=_schedule_part, nargs=3, metavar=("EPOCHS", "WARMUP", "CYCLE"),
+    ap.add_argument("--reward-schedule", type=non_negative, nargs=3, metavar=("EPOCHS", "WARMUP", "CYCLE"),
                     default=None, help="the reward models' epochs, warm-up epochs and first cosine cycle "
                     "(RewardTrainConfig.epochs, warmup_epochs, t0_epochs; patience_epochs and plot_every = EPOCHS)")
     ap.add_argument("--encoder", default=None, help="a built-in patchproj encoder (halo_jax.nn.encoders), for "

@@ -22,12 +22,21 @@ class OneLineParser(argparse.ArgumentParser):
         sys.exit(2)
 
 
-def count(text: str) -> int:
-    """argparse `type=` for a count: a whole number >= 1 (the scripts' trial, layout and drive counts)."""
+def _whole(text: str, minimum: int) -> int:
     try:
         n = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {n}")
+        raise argparse.ArgumentTypeError(f"expected a whole number >= {minimum}, got {text!r}") from None
+    if n < minimum:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= {minimum}, got {n}")
     return n
+
+
+def count(text: str) -> int:
+    """argparse `type=` for a count: a whole number >= 1 (the scripts' trial, layout and drive counts)."""
+    return _whole(text, 1)
+
+
+def non_negative(text: str) -> int:
+    """argparse `type=` for a whole number >= 0 (e.g. a warm-up of no epochs)."""
+    return _whole(text, 0)
