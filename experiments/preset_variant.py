@@ -10,7 +10,8 @@
 `--oncoming-walkers 2` adds two walkers to each expert drive, towards the robot (`DriveConfig.oncoming_walkers`);
 `--steer-noise 0.5` makes the training drives' expert an unsteady driver (`DriveConfig.steer_noise`, rad/s);
 `--goal-clip 0` gives the policy, V and Q networks the goal's distance unclipped (`NetworkConfig.goal_clip_m`);
-`--pooling grid` lets them read the patches in their grid order instead of their mean (`NetworkConfig.pooling`);
+`--pooling grid` lets them read the patches in their grid order instead of their mean (`NetworkConfig.pooling`),
+`--pooling mean_grid` in their grid order beside their mean;
 `--grid-side 2` sets how many cells per side that grid keeps (`NetworkConfig.grid_side`);
 `--reward-schedule 12 2 10` trains the reward models 12 epochs: a 2-epoch warm-up, then a 10-epoch
 cosine cycle (the standard preset's schedule on its previous 24 + 12 drives).
@@ -116,10 +117,10 @@ def _parser() -> OneLineParser:
     ap.add_argument("--goal-clip", type=float, default=None, metavar="M",
                     help="NetworkConfig.goal_clip_m: the networks read the goal's distance clipped at M m "
                     "(0: unclipped)")
-    ap.add_argument("--pooling", choices=("mean", "grid"), default=None,
+    ap.add_argument("--pooling", choices=("mean", "grid", "mean_grid"), default=None,
                     help="NetworkConfig.pooling: how the policy, V and pooled-Q networks read the patches")
     ap.add_argument("--grid-side", type=count, default=None, metavar="N",
-                    help="NetworkConfig.grid_side: cells per side of the grid with --pooling grid")
+                    help="NetworkConfig.grid_side: cells per side of the grid with --pooling grid or mean_grid")
     ap.add_argument("--no-progress", action="store_true")
     return ap
 

@@ -78,6 +78,8 @@ def test_preset_variant_changes_only_what_it_names(load_script):
     p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--pooling", "grid", "--grid-side", "2"]))
     assert changes == {"networks.pooling": "grid", "networks.grid_side": 2} and p.networks.grid_side == 2
     assert dataclasses.replace(p, networks=base.networks) == base and base.networks.grid_side == 4
+    p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--pooling", "mean_grid"]))
+    assert changes == {"networks.pooling": "mean_grid"} and p.networks.pooling == "mean_grid"
     # The standard's schedule on its previous 24 + 12 drives, back from the preset's 5 epochs.
     std = get_preset("standard")
     p, changes = mod._variant(std, mod._parser().parse_args(["--out", "o", "--reward-schedule", "12", "2", "10"]))

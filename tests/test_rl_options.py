@@ -248,6 +248,33 @@ def test_grid_pooling_keeps_the_layout_and_old_bundles_read_the_mean(tmp_path):
         GaussianPolicy(dataclasses.replace(cfg, grid_side=3)).init(jax.random.key(6), feats, goal)
 
 
+def test_mean_grid_pooling_reads_the_mean_beside_the_cells():
+    """`pooling = 'mean_grid'` with 2 x 2 cells of a 4 x 4 patch grid: by hand (NumPy), the mean
+    over all 16 patches ++ each 2 x 2 block's mean through one shared linear map, flattened in
+    row-major cell order, ++ goal -> MLP; the pooled bank (the cells) gives the same actions as
+    the full one, so training on it is training on the patches."""
+    from halo_jax.rl.common import network_bank
+
+    cfg = NetworkConfig(trunk=TINY, hidden=(16,), pooling="mean_grid", grid_side=2, grid_dim=3)
+    pol = GaussianPolicy(cfg)
+    feats = jax.random.normal(jax.random.key(15), (4, 16, 8))
+    goal = jnp.asarray([[2.0, 0.3], [5.0, -1.0], [12.0, 3.0], [1.0, 0.0]])
+    params = pol.init(jax.random.key(16), feats, goal)
+    mean, _ = pol.apply(params, feats, goal)
+    p = jax.tree.map(np.asarray, params)["params"]
+    f, g = np.asarray(feats).reshape(4, 4, 4, 8), np.asarray(goal)
+    cells = np.stack([f[:, r:r + 2, c:c + 2].mean((1, 2)) for r in (0, 2) for c in (0, 2)], 1)  # (4, 4, 8)
+    z = cells @ p["patch_proj"]["kernel"] + p["patch_proj"]["bias"]  # (4, 4, 3)
+    h = np.concatenate([f.mean((1, 2)), z.reshape(4, 12), np.minimum(g[:, :1], 10.0) / 10.0,
+                        np.cos(g[:, 1:]), np.sin(g[:, 1:])], -1)
+    assert p["hidden_0"]["kernel"].shape == (8 + 12 + 3, 16)
+    h = np.maximum(h @ p["hidden_0"]["kernel"] + p["hidden_0"]["bias"], 0.0)
+    np.testing.assert_allclose(mean, np.tanh(h @ p["mean"]["kernel"] + p["mean"]["bias"]), rtol=1e-5, atol=1e-6)
+    pooled = network_bank(feats, dataclasses.replace(cfg, critic="pooled"))
+    np.testing.assert_allclose(pooled, cells, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(pol.apply(params, pooled, goal)[0], mean, rtol=1e-5, atol=1e-6)
+
+
 def _regression_batch(n=64):
     """A contextual bandit: the reward is -(a - a*(s))^2 with a*(s) read from the features."""
     k = jax.random.split(jax.random.key(4), 2)

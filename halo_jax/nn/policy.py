@@ -2,7 +2,8 @@
 
     policy  features (B, P, d_e) ──mean over P──▶ (B, d_e) ++ goal ──MLP──▶ tanh mean (B, 2), log_std (2,)
             (with `NetworkConfig.pooling = 'grid'`, ours: ──block means──▶ (B, c, d_e) ──shared
-            Dense per cell──▶ (B, c, k) ──flattened in grid order──▶ (B, c k) in place of the mean)
+            Dense per cell──▶ (B, c, k) ──flattened in grid order──▶ (B, c k) in place of the mean;
+            with 'mean_grid', ours, the mean (B, d_e) ++ those (B, c k))
     V       the same structure ──▶ scalar (B,)
     Q       the reward model's structure: features ──N_sa Transformer layers──▶ F (B, P, d);
             actions (B, A, 2) ──trajectory masks──▶ mask CNN ──▶ W (B, A, P);
@@ -93,7 +94,7 @@ class ActionScale:
 
 CRITICS = ("trunk", "pooled")
 LOG_STDS = ("param", "state")
-POOLINGS = ("mean", "grid")
+POOLINGS = ("mean", "grid", "mean_grid")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,10 +135,12 @@ class NetworkConfig:
         DINOv2 tokens keeps some of the layout, since each token carries its context; the mean
         of a per-patch encoder's tokens (the built-in `patchproj`) keeps almost none: left and
         right look the same. Measured and not kept: on the demo's drives the grid's networks
-        overfit (docs/benchmark.md, "The networks read where things are").
-      grid_side: cells per side with `pooling = 'grid'` (ours: 4); the patch grid's side must be
-        a multiple of it (a grid already of that side is read as it is).
-      grid_dim: channels per cell with `pooling = 'grid'` (ours: 8).
+        overfit (docs/benchmark.md, "The networks read where things are"). Or 'mean_grid'
+        (ours, a departure from the paper): the mean ++ the grid's cells as with 'grid', so
+        the networks keep every channel of the mean and see the layout beside it.
+      grid_side: cells per side with `pooling = 'grid'` or 'mean_grid' (ours: 4); the patch
+        grid's side must be a multiple of it (a grid already of that side is read as it is).
+      grid_dim: channels per cell with `pooling = 'grid'` or 'mean_grid' (ours: 8).
     """
 
     trunk: RewardModelConfig = RewardModelConfig()
@@ -199,7 +202,8 @@ def _goal_input(goal, c: NetworkConfig):
 
 def grid_cells(features, grid_side: int):
     """(..., P, d) patch features of a square grid -> (..., grid_side**2, d): the mean of each
-    block of patches, the cells in row-major order (`NetworkConfig.pooling = 'grid'`)."""
+    block of patches, the cells in row-major order (`NetworkConfig.pooling = 'grid'`); the blocks
+    are of one size, so the mean of the cells is the mean of the patches."""
     p, d = features.shape[-2], features.shape[-1]
     g = math.isqrt(p)
     if g * g != p or g % grid_side:
@@ -211,11 +215,14 @@ def grid_cells(features, grid_side: int):
 
 def _pooled_input(features, goal, c: NetworkConfig):
     """(B, P, d_e), (B, 2) -> the MLP's input. Called inside a module's compact method: with
-    `pooling = 'grid'` it adds that module's `patch_proj` layer."""
+    `pooling = 'grid'` or 'mean_grid' it adds that module's `patch_proj` layer."""
     x = features.astype(jnp.float32)
-    if c.pooling == "grid":  # (B, cells, grid_dim) in cell order, flattened: the layout is kept
-        z = nn.Dense(c.grid_dim, name="patch_proj")(grid_cells(x, c.grid_side))
+    if c.pooling in ("grid", "mean_grid"):  # (B, cells, grid_dim) in cell order, flattened: the layout is kept
+        cells = grid_cells(x, c.grid_side)
+        z = nn.Dense(c.grid_dim, name="patch_proj")(cells)
         pooled = z.reshape(z.shape[:-2] + (z.shape[-2] * z.shape[-1],))
+        if c.pooling == "mean_grid":  # the mean of the cells is that of the patches
+            pooled = jnp.concatenate([jnp.mean(cells, axis=-2), pooled], axis=-1)
     else:
         pooled = jnp.mean(x, axis=-2)  # (B, d_e): uniform aggregation
     return jnp.concatenate([pooled, _goal_input(goal, c)], axis=-1)

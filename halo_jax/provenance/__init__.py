@@ -157,8 +157,9 @@ CLASS_LABELS: dict[str, Label] = {
     "NetworkConfig.q_action_input": _ours("the action also enters Q's head, besides its mask"),
     "NetworkConfig.critic": _paper(f"'trunk': the critics follow the reward model's structure; {POL}"),
     "NetworkConfig.pooling": _paper("'mean': 'patch embeddings F_t are averaged' (appendix, Policy Network)"),
-    "NetworkConfig.grid_side": _ours("4 x 4 cells, read only with pooling 'grid' (measured and not kept)"),
-    "NetworkConfig.grid_dim": _ours("8 channels per cell, read only with pooling 'grid'"),
+    "NetworkConfig.grid_side": _ours("4 x 4 cells, read only with pooling 'grid' or 'mean_grid' "
+                                     "(measured and not kept)"),
+    "NetworkConfig.grid_dim": _ours("8 channels per cell, read only with pooling 'grid' or 'mean_grid'"),
     "ActionScale.low": _ours("the Jackal preset's limits (v_min, -w_max)"),
     "ActionScale.high": _ours("the Jackal preset's limits (v_max, w_max)"),
     "PolicyTrainConfig.algo": _paper("IQL and TD3-BC, Sec. 5.1 and appendix Policy Training"),

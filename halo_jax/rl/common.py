@@ -77,15 +77,16 @@ def network_bank(bank, config: NetworkConfig, chunk: int = 1024):
     """The feature bank the networks need: with pooled critics every network reads only the mean
     over patches, so the bank is pooled once to (F, 1, d_e) float32 (the networks' mean of one
     patch is that patch: the same inputs up to float rounding, and the batches gather 1/P of the
-    bytes); with `NetworkConfig.pooling = 'grid'` likewise to the grid's cells (F, cells, d_e),
-    which the networks read as they are; with the trunk's critics the bank itself."""
+    bytes); with `NetworkConfig.pooling = 'grid'` or 'mean_grid' likewise to the grid's cells
+    (F, cells, d_e), which the networks read as they are; with the trunk's critics the bank
+    itself."""
     import numpy as np
 
     from halo_jax.nn.policy import grid_cells
 
     if config.critic != "pooled":
         return bank
-    if config.pooling == "grid":
+    if config.pooling in ("grid", "mean_grid"):
         pool = lambda x: grid_cells(x, config.grid_side)  # noqa: E731
     else:
         pool = lambda x: jnp.mean(x, axis=-2, keepdims=True)  # noqa: E731
