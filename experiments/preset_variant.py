@@ -4,6 +4,7 @@
         --out results/demo_drives24
 
 `--encoder patchproj_lcn` swaps the built-in encoder (features, reward model and policies);
+`--encoder geomnet` trains GeomNet in the run and reads its features (`halo_jax.nn.geomnet`);
 `--lighting varied` records each outdoor training drive at its own time of day (`DriveConfig.lighting`);
 `--td3bc-alpha 0.1` sets every TD3-BC run's alpha (`PolicyTrainConfig.alpha`);
 `--start-jitter 0.4 0.25` starts each training drive up to 0.4 m and 0.25 rad off its world's start;
@@ -58,12 +59,15 @@ def _variant(p, a):
         changes["td3bc.alpha"] = a.td3bc_alpha
     if a.encoder:
         from halo_jax.nn.encoders import PATCHPROJ_ENCODERS
+        from halo_jax.nn.geomnet import GEOMNET_ENCODER, GeomNetConfig
 
-        if a.encoder not in PATCHPROJ_ENCODERS or not p.encoder.startswith("patchproj"):
-            raise InputError(f"--encoder: one of {', '.join(PATCHPROJ_ENCODERS)} on a patchproj preset, "
-                             f"got {a.encoder!r}")
-        model = dataclasses.replace(p.reward.model, encoder=a.encoder)
-        trunk = dataclasses.replace(p.networks.trunk, encoder=a.encoder)
+        if a.encoder not in (*PATCHPROJ_ENCODERS, GEOMNET_ENCODER) or not p.encoder.startswith("patchproj"):
+            raise InputError(f"--encoder: one of {', '.join(PATCHPROJ_ENCODERS)}, {GEOMNET_ENCODER} on a patchproj "
+                             f"preset, got {a.encoder!r}")
+        # GeomNet's features are the privileged features' estimates: (P, 13) in place of (P, 384).
+        dim = GeomNetConfig(image_size=p.image_px).out_shape[1] if a.encoder == GEOMNET_ENCODER else None
+        model = dataclasses.replace(p.reward.model, encoder=a.encoder, feature_dim=dim or p.reward.model.feature_dim)
+        trunk = dataclasses.replace(p.networks.trunk, encoder=a.encoder, feature_dim=dim or p.networks.trunk.feature_dim)
         p = dataclasses.replace(p, encoder=a.encoder, reward=dataclasses.replace(p.reward, model=model),
                                 networks=dataclasses.replace(p.networks, trunk=trunk))
         changes["encoder"] = a.encoder
@@ -105,8 +109,9 @@ def _parser() -> OneLineParser:
     ap.add_argument("--reward-schedule", type=non_negative, nargs=3, metavar=("EPOCHS", "WARMUP", "CYCLE"),
                     default=None, help="the reward models' epochs, warm-up epochs and first cosine cycle "
                     "(RewardTrainConfig.epochs, warmup_epochs, t0_epochs; patience_epochs and plot_every = EPOCHS)")
-    ap.add_argument("--encoder", default=None, help="a built-in patchproj encoder (halo_jax.nn.encoders), for "
-                    "the features, the reward model's and the policies' configs alike")
+    ap.add_argument("--encoder", default=None, help="a built-in patchproj encoder (halo_jax.nn.encoders), or "
+                    "geomnet (trained in the run on the training drives' geometry), for the features, the "
+                    "reward model's and the policies' configs alike")
     ap.add_argument("--lighting", choices=("day", "varied"), default=None, help="DriveConfig.lighting")
     ap.add_argument("--start-jitter", type=float, nargs=2, metavar=("M", "RAD"), default=None,
                     help="DriveConfig.start_jitter_m and start_jitter_rad: each training drive's start jitter")

@@ -17,7 +17,8 @@ tuple of the right length) and every parameter against the tree the config impli
 names, same shapes, a float dtype, finite values). Any damage is one `InputError` naming the
 file and the field. This module imports only NumPy, msgpack and (inside the
 loader) JAX and the model module: no training code, no orbax, so a robot can score actions with
-the bundle and the inference dependencies only. (A policy bundle will live here too.)
+the bundle and the inference dependencies only. Policy bundles and the GeomNet encoder's
+bundles (`export_encoder`, `load_encoder_bundle`) are written and checked the same way.
 """
 
 from __future__ import annotations
@@ -419,3 +420,51 @@ def load_policy(path) -> PolicyActor:
         return net.action_scale.denormalize(jnp.clip(a, -1.0, 1.0))
 
     return PolicyActor(mean_fn=mean_fn, sample_fn=sample_fn, network=net, meta=b["meta"])
+
+
+# ----------------------------------------------------------------------------- encoder bundles
+
+ENCODER_FORMAT = "halo-jax/encoder-bundle"
+ENCODER_VERSION = 1
+__all__ += ["ENCODER_FORMAT", "export_encoder", "read_encoder_bundle", "load_encoder_bundle"]
+
+
+def export_encoder(path, params, config, *, meta: dict | None = None) -> Path:
+    """Write a trained GeomNet encoder's bundle (atomically): `params` of `GeomNet(config)`."""
+    bundle = {"format": ENCODER_FORMAT, "version": ENCODER_VERSION, "encoder": "geomnet",
+              "config": dataclasses.asdict(config), "meta": dict(meta or {}), "params": _pack_tree(jax_to_numpy(params))}
+    return _write_bundle(path, bundle)
+
+
+def read_encoder_bundle(path) -> dict:
+    """The bundle's fields: config (GeomNetConfig), meta, params; every field and parameter checked."""
+    import jax
+    import jax.numpy as jnp
+
+    from halo_jax.nn.geomnet import GeomNet, GeomNetConfig
+
+    path = Path(path)
+    raw = _read_bundle(path, "encoder", ENCODER_FORMAT, ENCODER_VERSION)
+    for key in ("encoder", "config", "params"):
+        if key not in raw:
+            raise InputError(f"{path}: {key}: missing")
+    if raw["encoder"] != "geomnet":
+        raise InputError(f"{path}: encoder: expected 'geomnet', got {str(raw['encoder'])[:40]!r}")
+    config = _config(GeomNetConfig, raw["config"], f"{path}: config")
+    params = _unpack_tree(raw["params"], f"{path}: params")
+    s = config.image_size
+    try:
+        shapes = jax.eval_shape(lambda x: GeomNet(config).init(jax.random.key(0), x),
+                                jax.ShapeDtypeStruct((1, s, s, 3), jnp.uint8))["params"]
+    except Exception as err:  # noqa: BLE001 - a config no network can be built from is bad input
+        raise InputError(f"{path}: config: no encoder can be built from it ({type(err).__name__})") from None
+    _check_params(params, shapes, f"{path}: params")
+    return {"config": config, "meta": raw.get("meta", {}), "params": params}
+
+
+def load_encoder_bundle(path):
+    """A `halo_jax.nn.geomnet.GeomNetEncoder` from its bundle (`export_encoder`)."""
+    from halo_jax.nn.geomnet import GeomNetEncoder
+
+    b = read_encoder_bundle(path)
+    return GeomNetEncoder(b["params"], b["config"], weights_file=str(path))

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from halo_jax.benchmark import evaluate as E
-from halo_jax.benchmark.pipeline import MARKER_DIR, STAGES, run_benchmark
+from halo_jax.benchmark.pipeline import MARKER_DIR, preset_stages, run_benchmark
 from halo_jax.benchmark.presets import get_preset
 from halo_jax.benchmark.table import LADDER, METHODS, PAPER_TABLE1, SCENARIOS
 from halo_jax.sim.families import time_of_day
@@ -30,7 +30,8 @@ SEEDED = ("vanp", "her_td3bc", "her_iql", "halo_td3bc", "halo_iql", "halo_dwa", 
           "privileged_iql")
 
 
-# The stage before the closed loops: the learned half ends here.
+# The tiny preset's stages (all but GeomNet's); the stage before the closed loops: the learned half ends here.
+STAGES = preset_stages(get_preset("tiny"))
 LAST_TRAINING_STAGE = STAGES[STAGES.index("evaluate") - 1]
 
 
@@ -587,6 +588,53 @@ def test_learned_methods_use_their_bundles(tiny_run):
     acts = np.asarray(scorer.grid.actions(jnp.asarray([0.6, 0.0])))
     r = np.asarray(scorer.score(jnp.asarray(feats[:2], jnp.float32), jnp.asarray(np.stack([acts, acts]))))
     assert np.all(np.isfinite(r)) and r.shape == (2, 25) and np.ptp(r[0]) > 0
+
+
+def test_geomnet_encoder_stage_trains_on_the_training_episodes(tiny_run, tmp_path):
+    """A copy of the tiny run with the `geomnet` encoder, resumed after its privileged features:
+    the encoder stage trains GeomNet on the training episodes' frames and privileged features,
+    scores it on the held-out episodes and exports its bundle; the features stage then encodes
+    every frame with that bundle, (T, P, 13) like the privileged features."""
+    from halo_jax.benchmark.pipeline import GEOMNET_BUNDLE, read_manifest
+    from halo_jax.data.features import read_features
+    from halo_jax.data.split import validation_mask
+    from halo_jax.export import read_encoder_bundle
+    from halo_jax.nn.geomnet import GeomNetConfig
+
+    src, _, _ = tiny_run
+    tiny = get_preset("tiny")
+    cfg = GeomNetConfig(image_size=tiny.image_px, width=8, context_layers=1, steps=40, batch_size=16, chunk=20)
+    model = dataclasses.replace(tiny.reward.model, encoder="geomnet", feature_dim=13)
+    p = dataclasses.replace(tiny, encoder="geomnet", geomnet=cfg, reward=dataclasses.replace(tiny.reward, model=model),
+                            networks=dataclasses.replace(tiny.networks, trunk=dataclasses.replace(
+                                tiny.networks.trunk, encoder="geomnet", feature_dim=13)))
+    out = tmp_path / "run"
+    shutil.copytree(src, out)
+    stages = preset_stages(p)
+    assert stages.index("privileged_features") < stages.index("encoder") < stages.index("features")
+    for stage in stages[stages.index("encoder"):]:
+        (out / MARKER_DIR / f"{stage}.json").unlink(missing_ok=True)
+    manifest = read_manifest(out)
+    manifest["config"] = json.loads(json.dumps(p.to_dict(), default=str))
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    lines: list[str] = []
+    manifest = run_benchmark(p, out, progress=False, log=lines.append, stop_after="features")
+    assert "[benchmark] privileged_features: done before, skipped" in lines
+    info = manifest["stages"]["encoder"]["info"]
+    dirs = [out / "episodes" / e["episode"] for e in json.loads((out / "episodes" / "index.json").read_text())["episodes"]]
+    held = validation_mask(len(dirs), p.reward.data.val_fraction, p.reward.data.seed)
+    frames = [len(read_features(d)[0]) for d in dirs]
+    assert info["training_frames"] == sum(f for f, h in zip(frames, held) if not h) > 0
+    assert info["validation_frames"] == sum(f for f, h in zip(frames, held) if h) > 0
+    assert 0.0 <= info["validation"]["class_accuracy"] <= 1.0 and info["final"]["updates"] == 40
+    b = read_encoder_bundle(out.joinpath(*GEOMNET_BUNDLE))
+    assert b["config"] == cfg and b["meta"]["validation"] == info["validation"]
+    assert (out / "encoder" / "curves.png").stat().st_size > 0
+    assert len((out / "encoder" / "history.jsonl").read_text().splitlines()) == 2
+    for d in dirs:
+        feats, meta = read_features(d, expect_encoder="geomnet")
+        assert feats.shape[1:] == (tiny.reward.model.num_patches, 13) and meta["weights_file"].endswith("geomnet.msgpack")
+        np.testing.assert_allclose(np.asarray(feats[:, :, 4:], np.float32).sum(-1), 1.0, atol=5e-3)
 
 
 def test_resume_skips_finished_stages_and_reproduces_the_learned_half(tiny_run, tmp_path):

@@ -203,7 +203,10 @@ def test_preset_seeds_and_ladder_fields():
 
     tiny = get_preset("tiny")
     assert tiny.seed_list == (0, 1) and tiny.policy_config("bc").algo == "bc"
-    assert tiny.policy_config("iql").seeds == (0, 1) and preset_stages(tiny) == STAGES
+    # Every stage but the GeomNet encoder's, which only a geomnet preset runs.
+    assert tiny.policy_config("iql").seeds == (0, 1) and preset_stages(tiny) == tuple(s for s in STAGES if s != "encoder")
+    assert "encoder" in preset_stages(dataclasses.replace(tiny, encoder="geomnet"))
+    assert "privileged_features" in preset_stages(dataclasses.replace(tiny, encoder="geomnet", ladder=()))
     assert get_preset("demo").seeds >= 3 and get_preset("standard").seeds == 5
     bare = dataclasses.replace(tiny, ladder=("oracle_dwa",))
     assert "policy_bc" not in preset_stages(bare) and "policy_halo_iql" in preset_stages(bare)

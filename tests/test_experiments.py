@@ -1,5 +1,6 @@
 """The input checks of the scripts under experiments/ and data_tools/ (their full runs are documented in docs/)."""
 
+import dataclasses
 import re
 import subprocess
 import sys
@@ -80,6 +81,11 @@ def test_preset_variant_changes_only_what_it_names(load_script):
     assert dataclasses.replace(p, networks=base.networks) == base and base.networks.grid_side == 4
     p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--pooling", "mean_grid"]))
     assert changes == {"networks.pooling": "mean_grid"} and p.networks.pooling == "mean_grid"
+    # GeomNet: its 13 features per patch for the reward model and the critics' trunk alike.
+    p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--encoder", "geomnet"]))
+    assert changes == {"encoder": "geomnet"} and p.encoder == "geomnet"
+    assert p.reward.model.feature_dim == p.networks.trunk.feature_dim == 13 != base.reward.model.feature_dim
+    assert p.reward.model.encoder == p.networks.trunk.encoder == "geomnet" and p.geomnet_config.image_size == p.image_px
     # The standard's schedule on its previous 24 + 12 drives, back from the preset's 5 epochs.
     std = get_preset("standard")
     p, changes = mod._variant(std, mod._parser().parse_args(["--out", "o", "--reward-schedule", "12", "2", "10"]))
@@ -151,6 +157,51 @@ def test_lowlight_ablation_without_a_finished_run_is_one_line_exit_2(tmp_path, b
                          (["--run", tmp_path, "--methods", ","], "--methods"),
                          (["--run", tmp_path, "--nope"], "--nope")):
         bad_input.check(args, script="experiments/lowlight_ablation.py", inputs=[tmp_path], match=re.escape(needle))
+
+
+def test_geomnet_transfer_on_the_tiny_preset(tmp_path, capsys, bad_input, load_script):
+    """A GeomNet bundle scored on the tiny preset's evaluation views: the metrics of every
+    scenario in range and the class recalls computed by hand on the same arrays; a missing,
+    damaged or wrong-size bundle is one line and exit 2."""
+    import contextlib
+    import io
+    import json
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from halo_jax.benchmark.presets import get_preset
+    from halo_jax.export import export_encoder
+    from halo_jax.nn.geomnet import GeomNet, GeomNetConfig
+
+    mod = load_script("experiments/geomnet_transfer.py")
+    tiny = get_preset("tiny")
+    cfg = GeomNetConfig(image_size=tiny.image_px, width=4, context_layers=1, steps=20, chunk=20)
+    params = GeomNet(cfg).init(jax.random.key(0), jnp.zeros((1, tiny.image_px, tiny.image_px, 3), jnp.uint8))["params"]
+    bundle = export_encoder(tmp_path / "g.msgpack", params, cfg)
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert mod.main(["--bundle", str(bundle), "--preset", "tiny", "--layouts", "1", "--poses", "2"]) == 0
+    r = json.loads(buf.getvalue())
+    for scenario in tiny.eval.scenarios:
+        m = r[scenario]
+        assert 0.0 <= m["class_accuracy"] <= 1.0 and m["depth_mae_m"] >= 0.0
+        assert all(0.0 <= v <= 1.0 for v in m["class_recall"].values()) and m["class_recall"]
+    t = np.zeros((1, 3, 13))
+    t[0, [0, 1], 4 + 4], t[0, 2, 4 + 8] = 1.0, 1.0  # two floor patches, one sky
+    p = t.copy()
+    p[0, 1, 4 + 4], p[0, 1, 4 + 8] = 0.0, 1.0  # the second floor patch read as sky
+    assert mod.class_recalls(p, t) == {"floor": 0.5, "sky": 1.0}
+    other = export_encoder(tmp_path / "o.msgpack", GeomNet(dataclasses.replace(cfg, image_size=28)).init(
+        jax.random.key(0), jnp.zeros((1, 28, 28, 3), jnp.uint8))["params"], dataclasses.replace(cfg, image_size=28))
+    (tmp_path / "cut.msgpack").write_bytes(bundle.read_bytes()[:100])
+    for args, needle in ((["--bundle", str(tmp_path / "none.msgpack")], "no such bundle"),
+                         (["--bundle", str(tmp_path / "cut.msgpack")], "not a msgpack encoder bundle"),
+                         (["--bundle", str(other), "--preset", "tiny"], "GeomNet reads 28 px images"),
+                         (["--bundle", str(bundle), "--preset", "nope"], "nope"),
+                         (["--bundle", str(bundle), "--layouts", "0"], "--layouts")):
+        bad_input.check(args, script="experiments/geomnet_transfer.py", inputs=[tmp_path], match=re.escape(needle))
 
 
 SCRIPTS = sorted(p for d in ("experiments", "data_tools") for p in (ROOT / d).glob("*.py")

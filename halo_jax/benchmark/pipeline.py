@@ -4,9 +4,11 @@
                collision, each recorded as a ROS 1 Jackal bag (`halo_jax.sim.record`)
     extract    bags -> episodes (`halo_jax.data.extract.extract_bag`, the path real SCAND bags take)
     answer     the oracle answers the five questions for every frame (`annotate_extracted`)
-    features   frozen patch features of every frame (`halo_jax.data.features.write_features`)
     privileged_features  the renderer's per-patch depth and surface class of every frame, beside
-               the features (`halo_jax.sim.privileged`; the `privileged_iql` rung)
+               the features (`halo_jax.sim.privileged`; the `privileged_iql` rung and GeomNet)
+    encoder    with the `geomnet` encoder only: GeomNet trained to predict the privileged features
+               from the frames of the training episodes (`halo_jax.nn.geomnet`), its bundle exported
+    features   frozen patch features of every frame (`halo_jax.data.features.write_features`)
     reward     train the reward model (`halo_jax.reward.train.fit_reward`) and export its bundle
     reward_privileged  the same training on the privileged features (the `privileged_iql` rung)
     relabel    transitions with hindsight goals, relabelled with the HALO and the HER reward
@@ -42,7 +44,7 @@ from halo_jax.io import atomic_write_text
 
 __all__ = ["STAGES", "BenchmarkContext", "run_benchmark", "stage_done", "read_manifest", "preset_stages"]
 
-STAGES = ("simulate", "extract", "answer", "features", "privileged_features", "reward", "reward_privileged",
+STAGES = ("simulate", "extract", "answer", "privileged_features", "encoder", "features", "reward", "reward_privileged",
           "relabel", "policy_halo_iql", "policy_halo_td3bc", "policy_her_iql", "policy_her_td3bc",
           "policy_bc", "policy_oracle_iql", "policy_oracle_td3bc", "policy_privileged_iql", "policy_vanp",
           "evaluate", "report")
@@ -354,12 +356,31 @@ def stage_answer(ctx: BenchmarkContext) -> dict:
             "corrective_actions": corrective}
 
 
+GEOMNET_BUNDLE = ("bundles", "geomnet.msgpack")
+
+
+def encoder_weights(ctx: BenchmarkContext) -> str | None:
+    """The weights the preset's encoder reads: the run's own GeomNet bundle, else `--weights`."""
+    from halo_jax.nn.geomnet import GEOMNET_ENCODER
+
+    return str(ctx.path(*GEOMNET_BUNDLE)) if ctx.preset.encoder == GEOMNET_ENCODER else ctx.weights
+
+
 def make_encoder(preset, weights: str | None = None):
-    """The preset's frozen encoder: `patchproj` at `image_px`, DINOv2 from `weights`, or the
-    `privileged` one (`BenchmarkPreset.privileged_view`: the renderer's geometry pooled per patch)."""
+    """The preset's frozen encoder: `patchproj` at `image_px`, DINOv2 from `weights`, a trained
+    GeomNet from its bundle (`weights`), or the `privileged` one (`BenchmarkPreset.privileged_view`:
+    the renderer's geometry pooled per patch)."""
     from halo_jax.benchmark.presets import PRIVILEGED_ENCODER
     from halo_jax.nn.encoders import DINOV2_ENCODERS, PATCHPROJ_ENCODERS, PatchProjEncoder, patchproj_config
+    from halo_jax.nn.geomnet import GEOMNET_ENCODER
 
+    if preset.encoder == GEOMNET_ENCODER:
+        from halo_jax.export import load_encoder_bundle
+
+        enc = load_encoder_bundle(weights)
+        if enc.config != preset.geomnet_config:
+            raise InputError(f"{weights}: GeomNet config differs from the preset's")
+        return enc
     if preset.encoder == PRIVILEGED_ENCODER:
         from halo_jax.sim.privileged import PrivilegedConfig, PrivilegedEncoder
 
@@ -389,7 +410,7 @@ def stage_features(ctx: BenchmarkContext) -> dict:
     from halo_jax.data.features import EvalTransform, write_features
 
     p = ctx.preset
-    enc = make_encoder(p, ctx.weights)
+    enc = make_encoder(p, encoder_weights(ctx))
     transform = EvalTransform(resize_short=p.resize_px, crop=p.image_px)
     dirs = _episode_dirs(ctx)
     total = sum(len(read_episode(d)) for d in dirs)
@@ -420,6 +441,51 @@ def stage_privileged_features(ctx: BenchmarkContext) -> dict:
             advance()
     return {"encoder": enc.name, "file": f"{PRIVILEGED_SOURCE.features}.npy", "frames": frames,
             "shape": list(enc.out_shape)}
+
+
+def stage_encoder(ctx: BenchmarkContext) -> dict:
+    """Train GeomNet on the training episodes' frames and privileged features; export its bundle."""
+    from halo_jax.data.episode import read_episode
+    from halo_jax.data.features import EvalTransform, eval_transform, read_features
+    from halo_jax.data.split import validation_mask
+    from halo_jax.export import export_encoder
+    from halo_jax.io import write_jsonl
+    from halo_jax.nn.geomnet import GeomNetEncoder, fit_geomnet, geomnet_metrics
+    from halo_jax.viz.curves import plot_geomnet_curves
+
+    p = ctx.preset
+    cfg = p.geomnet_config
+    transform = EvalTransform(resize_short=p.resize_px, crop=p.image_px)
+    dirs = _episode_dirs(ctx)
+    # The reward model's split: GeomNet never trains on the episodes the reward model and the
+    # policies are validated on, and is scored on them.
+    held_out = validation_mask(len(dirs), p.reward.data.val_fraction, p.reward.data.seed)
+    images, targets, val = [], [], []
+    total = sum(len(read_episode(d)) for d in dirs)
+    with ctx.bar("encoder: frames (crops and privileged features)", total, "frames") as advance:
+        for d, out in zip(dirs, held_out):
+            ep = read_episode(d)
+            images += [eval_transform(ep.image(i), transform) for i in range(len(ep))]
+            targets.append(np.asarray(read_features(d, name=PRIVILEGED_SOURCE.features)[0], np.float32))
+            val += [bool(out)] * len(ep)
+            advance(len(ep))
+    images, targets, val = np.stack(images), np.concatenate(targets), np.asarray(val)
+    with ctx.bar(f"encoder: GeomNet updates ({int((~val).sum())} training frames)", cfg.steps, "updates") as advance:
+        params, hist = fit_geomnet(images[~val], targets[~val], cfg, key=_key(p.seed, 30),
+                                   on_chunk=lambda n, row: advance(n))
+    enc = GeomNetEncoder(params, cfg)
+    pred = np.concatenate([np.asarray(enc(images[val][i:i + 256])) for i in range(0, int(val.sum()), 256)])
+    from halo_jax.sim.privileged import PrivilegedConfig
+
+    metrics = geomnet_metrics(pred, targets[val], PrivilegedConfig().max_depth_m)
+    meta = {"source": "halo-jax benchmark", "preset": p.name, "training_frames": int((~val).sum()),
+            "validation_frames": int(val.sum()), "validation": metrics}
+    with _atomic_dir(ctx.path("encoder")) as tmp:
+        write_jsonl(tmp / "history.jsonl", hist)
+        plot_geomnet_curves(hist, tmp / "curves.png", metrics)
+    export_encoder(ctx.path(*GEOMNET_BUNDLE), params, cfg, meta=meta)
+    return {**meta, "final": hist[-1], "bundle": "/".join(GEOMNET_BUNDLE),
+            "curves": "encoder/curves.png", "history": "encoder/history.jsonl"}
 
 
 def _reward_metrics(hist: list[dict]) -> dict:
@@ -723,7 +789,7 @@ def stage_evaluate(ctx: BenchmarkContext) -> dict:
     # One set of trial worlds for every robot: a start jitter is kept only if it is free for all.
     worlds = E.evaluation_worlds(ev, tuple(RobotConfig.preset(r) for r in robots))
     n = int(worlds.start.shape[0])
-    encoder = make_encoder(p, ctx.weights)
+    encoder = make_encoder(p, encoder_weights(ctx))
     methods = ("expert",) + tuple(ev.methods) + tuple(p.ladder)
     seeds = p.seed_list
     key = evaluation_key(ev)
@@ -804,7 +870,7 @@ def stage_report(ctx: BenchmarkContext) -> dict:
 
 STAGE_FUNCTIONS: dict[str, Callable[[BenchmarkContext], dict]] = {
     "simulate": stage_simulate, "extract": stage_extract, "answer": stage_answer, "features": stage_features,
-    "privileged_features": stage_privileged_features, "reward": stage_reward,
+    "privileged_features": stage_privileged_features, "encoder": stage_encoder, "reward": stage_reward,
     "reward_privileged": stage_reward_privileged, "relabel": stage_relabel,
     **{name: _policy_stage(name) for name in STAGES if name in ("policy_" + m for m in POLICY_METHODS)},
     "policy_vanp": _vanp_stage,
@@ -817,9 +883,12 @@ STAGE_FUNCTIONS: dict[str, Callable[[BenchmarkContext], dict]] = {
 
 def preset_stages(preset) -> tuple[str, ...]:
     """The stages a preset runs: every stage but the ladder's policy runs it does not list (and
-    VANP's when its evaluation does not run it)."""
-    return tuple(s for s in STAGES if (s not in LADDER_STAGES or LADDER_STAGES[s] in preset.ladder)
-                 and (s != "policy_vanp" or "vanp" in preset.eval.methods))
+    VANP's when its evaluation does not run it, and the `encoder` stage but with GeomNet, whose
+    training reads the privileged features)."""
+    geomnet = preset.encoder == "geomnet"
+    return tuple(s for s in STAGES if (s not in LADDER_STAGES or LADDER_STAGES[s] in preset.ladder
+                                       or (s == "privileged_features" and geomnet))
+                 and (s != "policy_vanp" or "vanp" in preset.eval.methods) and (s != "encoder" or geomnet))
 
 
 def run_benchmark(preset, out_dir, *, weights: str | None = None, progress: bool = True,
@@ -845,7 +914,7 @@ def run_benchmark(preset, out_dir, *, weights: str | None = None, progress: bool
                          f"{manifest.get('preset')!r}); use a new --out")
     if manifest is None and out.exists() and any(out.iterdir()):
         raise InputError(f"--out: {out} is not empty and holds no benchmark manifest; use a new --out")
-    if not preset.encoder.startswith("patchproj"):
+    if not preset.encoder.startswith("patchproj") and preset.encoder != "geomnet":  # geomnet: the run trains it
         make_encoder(preset, weights)  # fail before any work on a missing weights file
     out.mkdir(parents=True, exist_ok=True)
     (out / MARKER_DIR).mkdir(exist_ok=True)

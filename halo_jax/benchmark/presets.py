@@ -31,6 +31,7 @@ import math
 from halo_jax.data.extract import ExtractConfig
 from halo_jax.errors import InputError
 from halo_jax.geometry import CameraConfig
+from halo_jax.nn.geomnet import GeomNetConfig
 from halo_jax.nn.policy import ActionScale, NetworkConfig
 from halo_jax.nn.reward_model import RewardModelConfig
 from halo_jax.planning.dwa import DWAConfig
@@ -214,7 +215,9 @@ class BenchmarkPreset:
       name: preset name.
       seed: master seed (reward-model and policy initialisation; ours: 0).
       robot: robot preset name (SCAND's Jackal).
-      encoder: 'patchproj' (built-in, no weights) or a DINOv2 name ('dinov2_vits14': paper).
+      encoder: 'patchproj' (built-in, no weights) or a DINOv2 name ('dinov2_vits14': paper), or
+        'geomnet' (ours, `halo_jax.nn.geomnet`: trained in the run's `encoder` stage on the
+        training drives' frames and their privileged features).
       image_px: side of the encoder's input crop (px; paper: 224).
       resize_px: short side before the crop (px; paper: 256, DINOv2's eval transform).
       drives, extract: training data (`DriveConfig`, `ExtractConfig`).
@@ -235,6 +238,9 @@ class BenchmarkPreset:
         a lower rate; `RewardRestart`), or None for the first stage alone.
       vanp: the VANP baseline's sizes, a `halo_jax.vanp.presets.vanp_preset` name ('tiny', 'demo',
         'paper'; ours, docs/vanp.md lists each against VANP's own).
+      geomnet: GeomNet's sizes and training with `encoder = 'geomnet'` (None: `GeomNetConfig`'s
+        defaults at `image_px`); left out of `to_dict` when None, so the manifests of runs
+        written before the field still match.
     """
 
     name: str
@@ -259,6 +265,7 @@ class BenchmarkPreset:
     bc: PolicyTrainConfig | None = None
     reward_restart: RewardRestart | None = None
     vanp: str = "demo"
+    geomnet: GeomNetConfig | None = None
 
     def __post_init__(self):
         from halo_jax.vanp.presets import VANP_PRESET_NAMES
@@ -325,8 +332,16 @@ class BenchmarkPreset:
                                    reward=dataclasses.replace(self.reward, model=reads(self.reward.model)),
                                    networks=dataclasses.replace(self.networks, trunk=reads(self.networks.trunk)))
 
+    @property
+    def geomnet_config(self):
+        """The `GeomNetConfig` the `encoder` stage trains with (`geomnet`, or the defaults at `image_px`)."""
+        return self.geomnet if self.geomnet is not None else GeomNetConfig(image_size=self.image_px)
+
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        if self.geomnet is None:
+            del d["geomnet"]
+        return d
 
 
 def _model(image_px: int, encoder: str, *, feature_dim: int = 384, **kw) -> RewardModelConfig:

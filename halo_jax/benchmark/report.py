@@ -145,6 +145,7 @@ def _curves(run: Path, out: Path) -> list[str]:
         sources += [(f"{stem}_{p.parent.name}", p) for p in seeds]
     for name in POLICY_DIRS:
         sources.append((name, run / "policies" / name / "curves.png"))
+    sources.append(("geomnet", run / "encoder" / "curves.png"))  # with the geomnet encoder only
     for name, src in sources:
         if src.exists():
             dst = out / f"{name}.png"

@@ -10,6 +10,7 @@
 | `patchproj_lcn` | `patchproj` on each patch standardised by its own statistics   | none (seeded)      |
 | `patchproj_smooth` | `patchproj_std` with spatially smooth projection filters    | none (seeded)      |
 | `patchproj_ground` | `patchproj` on each image standardised by its lower half    | none (seeded)      |
+| `geomnet`       | ours: a small CNN trained on the simulator's geometry (`halo_jax.nn.geomnet`) -> (P, 13) | its bundle |
 
 `patchproj` (ours, for demos and tests where no DINOv2 weights exist) has the output shape of
 ViT-S/14: each 14 x 14 x 3 patch of the ImageNet-normalised image is projected by a fixed
@@ -209,7 +210,8 @@ class PatchProjEncoder:
 
 
 def load(name: str, weights: str | None = None, *, pos_interp: str = "auto"):
-    """The encoder called `name` (see ENCODER_NAMES); DINOv2 encoders need `weights`.
+    """The encoder called `name` (see ENCODER_NAMES, or 'geomnet'); DINOv2 encoders need `weights`,
+    a trained GeomNet its bundle as `weights`.
 
     Raises InputError for an unknown name, missing weights, or weights `load_encoder` rejects.
     """
@@ -225,4 +227,12 @@ def load(name: str, weights: str | None = None, *, pos_interp: str = "auto"):
         if pos_interp not in ("auto", "none"):
             raise InputError(f"--pos-interp: encoder {name} has no positional grid to resize (got {pos_interp})")
         return PatchProjEncoder(patchproj_config(name))
-    raise InputError(f"--encoder: unknown encoder {name!r}; available: {', '.join(ENCODER_NAMES)}")
+    if name == "geomnet":  # a trained GeomNet (halo_jax.nn.geomnet): its bundle is the weights
+        if weights is None:
+            raise InputError("--weights: encoder geomnet needs its bundle (the benchmark's bundles/geomnet.msgpack)")
+        if pos_interp not in ("auto", "none"):
+            raise InputError(f"--pos-interp: encoder geomnet has no positional grid to resize (got {pos_interp})")
+        from halo_jax.export import load_encoder_bundle
+
+        return load_encoder_bundle(weights)
+    raise InputError(f"--encoder: unknown encoder {name!r}; available: {', '.join(ENCODER_NAMES)}, geomnet")

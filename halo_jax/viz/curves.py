@@ -1,4 +1,5 @@
-"""Training-curve figures: the reward model's and the offline policies' (the paper's figures)."""
+"""Training-curve figures: the reward model's and the offline policies' (the paper's figures),
+and the GeomNet encoder's."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import numpy as np
 
 from halo_jax.io import save_figure
 
-__all__ = ["plot_reward_curves", "plot_policy_curves", "rolling_mean"]
+__all__ = ["plot_reward_curves", "plot_policy_curves", "plot_geomnet_curves", "rolling_mean"]
 
 REWARD_PANELS = (
     ("Plackett-Luce NLL", ("train/loss/pl", "val/loss/pl")),
@@ -102,3 +103,33 @@ def plot_policy_curves(history: list[dict], path, algo: str) -> list[str]:
     fig.tight_layout()
     save_figure(fig, path, dpi=90)
     return titles
+
+
+GEOMNET_PANELS = (("loss", "training: total loss"), ("depth_mse", "training: depth statistics' squared error"),
+                  ("class_xent", "training: surface classes' cross-entropy"))
+
+
+def plot_geomnet_curves(history: list[dict], path, validation: dict | None = None) -> list[str]:
+    """PNG of GeomNet's training (`halo_jax.nn.geomnet.fit_geomnet`'s history): one panel per
+    loss term against the update, each chunk's mean; the held-out metrics (`geomnet_metrics`)
+    in the title. Returns the panels' titles."""
+    if not history:
+        return []
+    plt = _pyplot()
+    x = [h["updates"] for h in history]
+    fig, axes = plt.subplots(1, len(GEOMNET_PANELS), figsize=(12, 3.6))
+    for ax, (key, title) in zip(axes, GEOMNET_PANELS):
+        ax.plot(x, [h[key] for h in history])
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("update")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    if validation:
+        v = validation
+        parts = [f"depth error {v['depth_mae_m']:.2f} m", f"class accuracy {v['class_accuracy']:.3f}"]
+        if v.get("glass_recall") is not None and v.get("glass_precision") is not None:
+            parts.append(f"glass recall {v['glass_recall']:.2f}, precision {v['glass_precision']:.2f}")
+        fig.suptitle("GeomNet on held-out episodes: " + "; ".join(parts), fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=90)
+    return [t for _, t in GEOMNET_PANELS]
