@@ -451,6 +451,7 @@ def stage_encoder(ctx: BenchmarkContext) -> dict:
     from halo_jax.export import export_encoder
     from halo_jax.io import write_jsonl
     from halo_jax.nn.geomnet import GeomNetEncoder, fit_geomnet, geomnet_metrics
+    from halo_jax.sim.privileged import PrivilegedConfig
     from halo_jax.viz.curves import plot_geomnet_curves
 
     p = ctx.preset
@@ -473,11 +474,11 @@ def stage_encoder(ctx: BenchmarkContext) -> dict:
     with ctx.bar(f"encoder: GeomNet updates ({int((~val).sum())} training frames)", cfg.steps, "updates") as advance:
         params, hist = fit_geomnet(images[~val], targets[~val], cfg, key=_key(p.seed, 30),
                                    on_chunk=lambda n, row: advance(n))
-    enc = GeomNetEncoder(params, cfg)
-    pred = np.concatenate([np.asarray(enc(images[val][i:i + 256])) for i in range(0, int(val.sum()), 256)])
-    from halo_jax.sim.privileged import PrivilegedConfig
-
-    metrics = geomnet_metrics(pred, targets[val], PrivilegedConfig().max_depth_m)
+    metrics = None  # a preset that holds no episode out has nothing to score GeomNet on
+    if val.any():
+        enc, held = GeomNetEncoder(params, cfg), images[val]
+        pred = np.concatenate([np.asarray(enc(held[i:i + 256])) for i in range(0, len(held), 256)])
+        metrics = geomnet_metrics(pred, targets[val], PrivilegedConfig().max_depth_m)
     meta = {"source": "halo-jax benchmark", "preset": p.name, "training_frames": int((~val).sum()),
             "validation_frames": int(val.sum()), "validation": metrics}
     with _atomic_dir(ctx.path("encoder")) as tmp:

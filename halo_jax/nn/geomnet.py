@@ -178,8 +178,7 @@ def fit_geomnet(images, targets, config: GeomNetConfig = GeomNetConfig(), *, key
     history = []
     t0 = time.perf_counter()
     # One compiled update per call: a `lax.scan` over the updates, with the data set a loop
-    # invariant, ran 50x slower on XLA:CPU (2.9 s an update on the standard's 8,000 frames,
-    # against 0.06 s; measured, 2-core AMD EPYC).
+    # invariant, ran tens of times slower on XLA:CPU (docs/encoder.md has the figures).
     for done in range(config.chunk, config.steps + 1, config.chunk):
         rows = []
         for k in jax.random.split(jax.random.fold_in(key, done), config.chunk):
