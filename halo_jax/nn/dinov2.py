@@ -346,7 +346,7 @@ class Dinov2Encoder:
         return self.config.image_size
 
     def __call__(self, images):
-        s = self.config.image_size
-        if images.ndim != 4 or tuple(images.shape[1:]) != (s, s, 3) or images.dtype != np.uint8:
-            raise ValueError(f"images: expected uint8 (B, {s}, {s}, 3), got {images.dtype} {tuple(images.shape)}")
+        from halo_jax.nn.encoders import check_images
+
+        check_images(images, self.config.image_size)
         return apply_dinov2(self.params, images, config=self.config)

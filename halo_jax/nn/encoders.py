@@ -201,12 +201,16 @@ class PatchProjEncoder:
         return h.hexdigest()
 
     def __call__(self, images):
-        s = self.config.image_size
-        if images.ndim != 4 or tuple(images.shape[1:]) != (s, s, 3) or images.dtype != np.uint8:
-            raise ValueError(f"images: expected uint8 (B, {s}, {s}, 3), got {images.dtype} {tuple(images.shape)}")
+        check_images(images, self.config.image_size)
         proj, pos = _patchproj_arrays(self.config)
         return _patchproj_apply(proj, pos, images, patch_size=self.config.patch_size,
                                 input_norm=self.config.input_norm)
+
+
+def check_images(images, size: int, batch: str = "B") -> None:
+    """The encoder protocol's input: uint8 (batch, size, size, 3); ValueError naming what came."""
+    if images.ndim != 4 or tuple(images.shape[1:]) != (size, size, 3) or images.dtype != np.uint8:
+        raise ValueError(f"images: expected uint8 ({batch}, {size}, {size}, 3), got {images.dtype} {tuple(images.shape)}")
 
 
 def load(name: str, weights: str | None = None, *, pos_interp: str = "auto"):

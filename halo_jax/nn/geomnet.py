@@ -34,6 +34,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from halo_jax.nn.encoders import check_images
+
 __all__ = ["GEOMNET_ENCODER", "GeomNetConfig", "GeomNet", "GeomNetEncoder", "fit_geomnet", "geomnet_metrics"]
 
 GEOMNET_ENCODER = "geomnet"
@@ -165,8 +167,7 @@ def fit_geomnet(images, targets, config: GeomNetConfig = GeomNetConfig(), *, key
     images = np.asarray(images)
     targets = np.asarray(targets, np.float32)
     s = config.image_size
-    if images.ndim != 4 or images.shape[1:] != (s, s, 3) or images.dtype != np.uint8:
-        raise ValueError(f"images: expected uint8 (N, {s}, {s}, 3), got {images.dtype} {images.shape}")
+    check_images(images, s, batch="N")
     if targets.shape != (images.shape[0], *config.out_shape):
         raise ValueError(f"targets: expected {(images.shape[0], *config.out_shape)}, got {targets.shape}")
     module, opt, run_step = _train_fns(config)
@@ -236,7 +237,5 @@ class GeomNetEncoder:
         return h.hexdigest()
 
     def __call__(self, images):
-        s = self.config.image_size
-        if images.ndim != 4 or tuple(images.shape[1:]) != (s, s, 3) or images.dtype != np.uint8:
-            raise ValueError(f"images: expected uint8 (B, {s}, {s}, 3), got {images.dtype} {tuple(images.shape)}")
+        check_images(images, self.config.image_size)
         return self._predict(self.params, images)
