@@ -19,7 +19,6 @@ one stderr line and exit code 2.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import sys
 
@@ -30,31 +29,18 @@ from halo_jax.errors import InputError, OneLineParser, count
 
 def frames(preset, layouts: int, poses: int):
     """{scenario: (degraded uint8 (F, S, S, 3), clean uint8 (F, S, S, 3))} in the encoder's view."""
-    import jax
     import jax.numpy as jnp
 
-    from halo_jax.benchmark import evaluate as E
+    from halo_jax.benchmark.evaluate import probe_views
     from halo_jax.sim.render import render
-    from halo_jax.sim.world import unstack_world
 
-    ev = dataclasses.replace(preset.eval, trials=layouts)
     cam = preset.encoder_camera
-    out = {}
-    for s, scenario in enumerate(ev.scenarios):
-        worlds = E.trial_worlds(scenario, ev, robot=preset.robot_config)
-        degraded, clean = [], []
-        for i in range(layouts):
-            w = unstack_world(worlds, i)
-            x, y, yaw = (float(v) for v in np.asarray(w.start))
-            lit = w.replace(light=jnp.float32(1.0), noise=jnp.float32(0.0))
-            for k in range(poses):
-                d = 2.0 * k
-                pose = jnp.asarray([x + d * np.cos(yaw), y + d * np.sin(yaw), yaw], jnp.float32)
-                key = jax.random.key(1000 * s + 10 * i + k)
-                degraded.append(np.asarray(render(w, pose, cam, key)))
-                clean.append(np.asarray(render(lit, pose, cam)))
-        out[scenario] = (np.stack(degraded), np.stack(clean))
-    return out
+    out: dict[str, tuple[list, list]] = {}
+    for scenario, w, pose, key in probe_views(preset, layouts, poses):
+        degraded, clean = out.setdefault(scenario, ([], []))
+        degraded.append(np.asarray(render(w, pose, cam, key)))
+        clean.append(np.asarray(render(w.replace(light=jnp.float32(1.0), noise=jnp.float32(0.0)), pose, cam)))
+    return {scenario: (np.stack(d), np.stack(c)) for scenario, (d, c) in out.items()}
 
 
 def _cosine(a, b):

@@ -21,7 +21,6 @@ another image size) is one stderr line and exit code 2.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import sys
 
@@ -32,31 +31,18 @@ from halo_jax.errors import InputError, OneLineParser, count
 
 def views(preset, layouts: int, poses: int):
     """{scenario: (images uint8 (F, S, S, 3), privileged features (F, P, 13))} in the encoder's view."""
-    import jax
-    import jax.numpy as jnp
-
-    from halo_jax.benchmark import evaluate as E
+    from halo_jax.benchmark.evaluate import probe_views
     from halo_jax.sim.privileged import PrivilegedConfig, PrivilegedEncoder, geometry_image
     from halo_jax.sim.render import render
-    from halo_jax.sim.world import unstack_world
 
-    ev = dataclasses.replace(preset.eval, trials=layouts)
     cam = preset.encoder_camera
     privileged = PrivilegedEncoder(PrivilegedConfig(image_size=preset.image_px))  # the privileged rung's own
-    out = {}
-    for s, scenario in enumerate(ev.scenarios):
-        worlds = E.trial_worlds(scenario, ev, robot=preset.robot_config)
-        images, feats = [], []
-        for i in range(layouts):
-            w = unstack_world(worlds, i)
-            x, y, yaw = (float(v) for v in np.asarray(w.start))
-            for k in range(poses):
-                d = 2.0 * k
-                pose = jnp.asarray([x + d * np.cos(yaw), y + d * np.sin(yaw), yaw], jnp.float32)
-                images.append(np.asarray(render(w, pose, cam, jax.random.key(1000 * s + 10 * i + k))))
-                feats.append(np.asarray(privileged(geometry_image(w, pose, cam)[None]))[0])
-        out[scenario] = (np.stack(images), np.stack(feats))
-    return out
+    out: dict[str, tuple[list, list]] = {}
+    for scenario, w, pose, key in probe_views(preset, layouts, poses):
+        images, feats = out.setdefault(scenario, ([], []))
+        images.append(np.asarray(render(w, pose, cam, key)))
+        feats.append(np.asarray(privileged(geometry_image(w, pose, cam)[None]))[0])
+    return {scenario: (np.stack(i), np.stack(f)) for scenario, (i, f) in out.items()}
 
 
 def class_recalls(predicted, targets) -> dict:

@@ -242,6 +242,27 @@ def test_trial_worlds_free_for_every_robot_given():
     np.testing.assert_array_equal(np.asarray(w.box_center), np.asarray(j.box_center))
 
 
+def test_probe_views_walk_on_from_each_layouts_start():
+    """The experiments' views: per scenario its first 2 trial worlds (the protocol's), each from
+    its start and 2 m, then 4 m, on along the start heading (by hand), with one render key each."""
+    import dataclasses
+
+    p = get_preset("tiny")
+    views = list(E.probe_views(p, 2, 3))
+    assert [v[0] for v in views] == [s for s in p.eval.scenarios for _ in range(6)]
+    keys = set()
+    for s, scenario in enumerate(p.eval.scenarios):
+        worlds = E.trial_worlds(scenario, dataclasses.replace(p.eval, trials=2), robot=p.robot_config)
+        for i in range(2):
+            x, y, yaw = np.asarray(worlds.start[i], np.float64)
+            for k in range(3):
+                _, w, pose, key = views[6 * s + 3 * i + k]
+                np.testing.assert_array_equal(np.asarray(w.box_center), np.asarray(worlds.box_center[i]))
+                np.testing.assert_allclose(pose, [x + 2.0 * k * np.cos(yaw), y + 2.0 * k * np.sin(yaw), yaw], atol=1e-5)
+                keys.add(tuple(np.asarray(jax.random.key_data(key)).ravel()))
+    assert len(keys) == len(views)
+
+
 def test_summarise_makes_table_cells():
     metrics = {"dwa": {"success": np.array([1, 0, 1, 1], bool), "norm_length": np.array([1.0, 0.5, 2.0, 1.0]),
                        "frechet": np.array([0.0, 1.0, 2.0, 4.0])}}

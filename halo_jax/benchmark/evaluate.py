@@ -53,8 +53,8 @@ import numpy as np
 
 from halo_jax.robots import RobotConfig
 
-__all__ = ["trial_worlds", "evaluation_worlds", "robot_cameras", "simplified_paths", "sim_config", "make_policy",
-           "run_method", "trial_record", "trial_metrics", "learned_policy_factory", "halo_dwa_factory",
+__all__ = ["trial_worlds", "evaluation_worlds", "probe_views", "robot_cameras", "simplified_paths", "sim_config",
+           "make_policy", "run_method", "trial_record", "trial_metrics", "learned_policy_factory", "halo_dwa_factory",
            "oracle_dwa_policy", "oracle_dwa_carries", "run_seeds", "seed_records", "summarise", "polar_goal", "EvalResult",
            "final_hits", "OUTCOMES", "trial_outcomes", "outcome_shares", "jittered_start"]
 
@@ -125,6 +125,26 @@ def evaluation_worlds(config, robot: RobotConfig | tuple = RobotConfig.jackal())
     one robot or all the evaluation's robots (`trial_worlds`)."""
     per = [trial_worlds(s, config, robot=robot) for s in config.scenarios]
     return jax.tree.map(lambda *xs: jnp.asarray(np.concatenate([np.asarray(x) for x in xs])), *per)
+
+
+def probe_views(preset, layouts: int, poses: int, step_m: float = 2.0):
+    """Views of the evaluation scenarios for probing an encoder (the experiments' scripts): each
+    scenario's first `layouts` trial worlds (the preset's protocol, one per layout), each seen
+    from `poses` poses, the start and then `step_m` further on along the start heading each.
+    Yields (scenario, world, pose (3,) float32, render key), the key fixed per scenario, layout
+    and pose."""
+    from halo_jax.sim.world import unstack_world
+
+    ev = dataclasses.replace(preset.eval, trials=layouts)
+    for s, scenario in enumerate(ev.scenarios):
+        worlds = trial_worlds(scenario, ev, robot=preset.robot_config)
+        for i in range(layouts):
+            w = unstack_world(worlds, i)
+            x, y, yaw = (float(v) for v in np.asarray(w.start))
+            for k in range(poses):
+                d = step_m * k
+                pose = jnp.asarray([x + d * np.cos(yaw), y + d * np.sin(yaw), yaw], jnp.float32)
+                yield scenario, w, pose, jax.random.key(1000 * s + 10 * i + k)
 
 
 def robot_cameras(robot: RobotConfig, train_camera, resize_short: int | None = None):
