@@ -886,7 +886,9 @@ def preset_stages(preset) -> tuple[str, ...]:
     """The stages a preset runs: every stage but the ladder's policy runs it does not list (and
     VANP's when its evaluation does not run it, and the `encoder` stage but with GeomNet, whose
     training reads the privileged features)."""
-    geomnet = preset.encoder == "geomnet"
+    from halo_jax.nn.geomnet import GEOMNET_ENCODER
+
+    geomnet = preset.encoder == GEOMNET_ENCODER
     return tuple(s for s in STAGES if (s not in LADDER_STAGES or LADDER_STAGES[s] in preset.ladder
                                        or (s == "privileged_features" and geomnet))
                  and (s != "policy_vanp" or "vanp" in preset.eval.methods) and (s != "encoder" or geomnet))
@@ -915,7 +917,9 @@ def run_benchmark(preset, out_dir, *, weights: str | None = None, progress: bool
                          f"{manifest.get('preset')!r}); use a new --out")
     if manifest is None and out.exists() and any(out.iterdir()):
         raise InputError(f"--out: {out} is not empty and holds no benchmark manifest; use a new --out")
-    if not preset.encoder.startswith("patchproj") and preset.encoder != "geomnet":  # geomnet: the run trains it
+    from halo_jax.nn.geomnet import GEOMNET_ENCODER
+
+    if not preset.encoder.startswith("patchproj") and preset.encoder != GEOMNET_ENCODER:  # the run trains it
         make_encoder(preset, weights)  # fail before any work on a missing weights file
     out.mkdir(parents=True, exist_ok=True)
     (out / MARKER_DIR).mkdir(exist_ok=True)
