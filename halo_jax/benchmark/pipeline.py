@@ -462,10 +462,9 @@ def stage_encoder(ctx: BenchmarkContext) -> dict:
     # policies are validated on, and is scored on them.
     held_out = validation_mask(len(dirs), p.reward.data.val_fraction, p.reward.data.seed)
     images, targets, val = [], [], []
-    total = sum(len(read_episode(d)) for d in dirs)
-    with ctx.bar("encoder: frames (crops and privileged features)", total, "frames") as advance:
-        for d, out in zip(dirs, held_out):
-            ep = read_episode(d)
+    episodes = [read_episode(d) for d in dirs]
+    with ctx.bar("encoder: frames (crops and privileged features)", sum(map(len, episodes)), "frames") as advance:
+        for d, ep, out in zip(dirs, episodes, held_out):
             images += [eval_transform(ep.image(i), transform) for i in range(len(ep))]
             targets.append(np.asarray(read_features(d, name=PRIVILEGED_SOURCE.features)[0], np.float32))
             val += [bool(out)] * len(ep)
