@@ -10,6 +10,7 @@
 `--start-jitter 0.4 0.25` starts each training drive up to 0.4 m and 0.25 rad off its world's start;
 `--oncoming-walkers 2` adds two walkers to each expert drive, towards the robot (`DriveConfig.oncoming_walkers`);
 `--steer-noise 0.5` makes the training drives' expert an unsteady driver (`DriveConfig.steer_noise`, rad/s);
+`--final-goal-share 0.5` aims half the hindsight stretches at the drive's own destination (`TransitionConfig.final_goal_share`);
 `--goal-clip 0` gives the policy, V and Q networks the goal's distance unclipped (`NetworkConfig.goal_clip_m`);
 `--pooling grid` lets them read the patches in their grid order instead of their mean (`NetworkConfig.pooling`),
 `--pooling mean_grid` in their grid order beside their mean;
@@ -85,6 +86,9 @@ def _variant(p, a):
                  "plot_every": epochs}
         p = dataclasses.replace(p, reward=dataclasses.replace(p.reward, **sched))
         changes.update({f"reward.{k}": v for k, v in sched.items()})
+    if a.final_goal_share is not None:  # every policy's and VANP's hindsight goals
+        p = dataclasses.replace(p, transitions=dataclasses.replace(p.transitions, final_goal_share=a.final_goal_share))
+        changes["transitions.final_goal_share"] = a.final_goal_share
     if a.goal_clip is not None:
         p = dataclasses.replace(p, networks=dataclasses.replace(p.networks, goal_clip_m=a.goal_clip))
         changes["networks.goal_clip_m"] = a.goal_clip
@@ -119,6 +123,9 @@ def _parser() -> OneLineParser:
                     help="DriveConfig.oncoming_walkers: walkers added to each expert drive, towards the robot")
     ap.add_argument("--steer-noise", type=float, default=None, metavar="RAD_S",
                     help="DriveConfig.steer_noise: the training drives' expert steers this unsteadily")
+    ap.add_argument("--final-goal-share", type=float, default=None, metavar="P",
+                    help="TransitionConfig.final_goal_share: the share of hindsight stretches whose goal is "
+                    "the drive's own destination")
     ap.add_argument("--goal-clip", type=float, default=None, metavar="M",
                     help="NetworkConfig.goal_clip_m: the networks read the goal's distance clipped at M m "
                     "(0: unclipped)")

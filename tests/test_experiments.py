@@ -39,6 +39,8 @@ def test_preset_variant_bad_input_is_one_line_exit_2(tmp_path, bad_input):
                          (["--pooling", "max", "--out", tmp_path / "o"], "--pooling"),
                          (["--grid-side", "0", "--out", tmp_path / "o"], "--grid-side"),
                          (["--goal-clip", "-1", "--out", tmp_path / "o"], "goal_clip_m"),
+                         (["--final-goal-share", "1.5", "--out", tmp_path / "o"], "final_goal_share"),
+                         (["--final-goal-share", "nan", "--out", tmp_path / "o"], "final_goal_share"),
                          (["--goal-clip", "nan", "--out", tmp_path / "o"], "goal_clip_m"),
                          (["--reward-schedule", "5", "1", "--out", tmp_path / "o"], "--reward-schedule"),
                          (["--reward-schedule", "5", "-1", "4", "--out", tmp_path / "o"], "--reward-schedule"),
@@ -79,6 +81,9 @@ def test_preset_variant_changes_only_what_it_names(load_script):
     p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--pooling", "grid", "--grid-side", "2"]))
     assert changes == {"networks.pooling": "grid", "networks.grid_side": 2} and p.networks.grid_side == 2
     assert dataclasses.replace(p, networks=base.networks) == base and base.networks.grid_side == 4
+    p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--final-goal-share", "0.5"]))
+    assert changes == {"transitions.final_goal_share": 0.5} and p.transitions.final_goal_share == 0.5
+    assert dataclasses.replace(p, transitions=base.transitions) == base and base.transitions.final_goal_share == 0.0
     p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--pooling", "mean_grid"]))
     assert changes == {"networks.pooling": "mean_grid"} and p.networks.pooling == "mean_grid"
     # GeomNet: its 13 features per patch for the reward model and the critics' trunk alike.

@@ -144,3 +144,30 @@ def test_the_action_is_the_twist_that_moves_the_robot_to_the_next_frame(tmp_path
     for t in range(n - 1):
         nxt = np.asarray(rollout_from_pose(pose[t], tr.action[t], dt, dt))[-1]
         np.testing.assert_allclose(nxt, pose[t + 1], atol=1e-4)
+
+
+def test_final_goal_share_aims_stretches_at_the_last_pose():
+    n = 200
+    pose = np.stack([np.arange(n) * 0.25, np.zeros(n), np.zeros(n)], -1)
+    base = TransitionConfig(hold_frames=(5, 20))
+    g0, d0 = hindsight_goals(pose, base, np.random.default_rng(0))
+    # A share of 0 draws nothing extra: the goals of before, bit for bit.
+    g_zero, d_zero = hindsight_goals(pose, TransitionConfig(hold_frames=(5, 20), final_goal_share=0.0),
+                                     np.random.default_rng(0))
+    np.testing.assert_array_equal(g_zero, g0)
+    np.testing.assert_array_equal(d_zero, d0)
+    # A share of 1: every goal is the last recorded position, reached (done) only at the last step.
+    g1, d1 = hindsight_goals(pose, TransitionConfig(hold_frames=(5, 20), final_goal_share=1.0),
+                             np.random.default_rng(0))
+    np.testing.assert_array_equal(g1, np.broadcast_to(pose[-1, :2], g1.shape))
+    np.testing.assert_array_equal(np.flatnonzero(d1), np.flatnonzero(np.abs(pose[1:, 0] - pose[-1, 0]) <= 0.5))
+    # A share of 0.5: stretches of both kinds; each stretch's goal is either the last pose or
+    # the N(10, 5) draw ahead (here within 30 m of its frame for the 10 +- 5 m draws).
+    g5, _ = hindsight_goals(pose, TransitionConfig(hold_frames=(5, 20), final_goal_share=0.5),
+                            np.random.default_rng(0))
+    final = np.all(g5 == pose[-1, :2], axis=1)
+    assert 0.2 < final[:150].mean() < 0.9
+    ahead = g5[~final, 0] - pose[:-1][~final, 0]
+    assert np.all((ahead >= 0) & (ahead <= 30.0))
+    with pytest.raises(ValueError, match="final_goal_share"):
+        TransitionConfig(final_goal_share=1.5)

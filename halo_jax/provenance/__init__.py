@@ -140,6 +140,7 @@ CLASS_LABELS: dict[str, Label] = {
     "TransitionConfig.goal_distance_mean_m": _ours("hindsight goals are not described; 10 m"),
     "TransitionConfig.goal_distance_std_m": _ours("hindsight goal spread, 5 m"),
     "TransitionConfig.goal_distance_min_m": _ours("no goal closer than 1 m"),
+    "TransitionConfig.final_goal_share": _ours("0: no stretch aims at the drive's own destination"),
     "TransitionConfig.hold_frames": _ours("a goal is held 2-10 s"),
     "TransitionConfig.goal_tolerance_m": _ours("goal reached within 0.5 m, as the evaluation"),
     "TransitionConfig.grid_augmentation": _ours("off: measured no better"),

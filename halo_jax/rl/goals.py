@@ -2,9 +2,11 @@
 
 An episode is cut into stretches; a stretch starting at frame i lasts L ~ U{hold_frames} frames
 and its goal is the recorded position D ~ N(goal_distance_mean_m, goal_distance_std_m) metres of
-path ahead of frame i, D truncated to [goal_distance_min_m, path left in the episode]. A stretch
-also ends where its goal is reached (s_t+1 within goal_tolerance_m: done = 1 there). Goals are
-given to the policies in the robot frame as (distance m, bearing rad).
+path ahead of frame i, D truncated to [goal_distance_min_m, path left in the episode]; with
+probability `final_goal_share` it is instead the episode's last recorded position (the drive's
+own destination: HER's "final" strategy). A stretch also ends where its goal is reached (s_t+1
+within goal_tolerance_m: done = 1 there). Goals are given to the policies in the robot frame as
+(distance m, bearing rad).
 """
 
 from __future__ import annotations
@@ -54,6 +56,9 @@ def hindsight_goals(pose, config: "TransitionConfig", rng: np.random.Generator):
         dist = float(np.clip(dist, min(config.goal_distance_min_m, left), left))
         j = int(np.searchsorted(arc, arc[i] + dist - 1e-9, side="left"))
         j = min(max(j, i + 1), t_len - 1)
+        # The extra draw only when the share is set, so a share of 0 keeps the goals of before.
+        if config.final_goal_share > 0 and rng.random() < config.final_goal_share:
+            j = t_len - 1
         g = pose[j, :2]
         hold = int(rng.integers(lo_h, hi_h + 1))
         end = min(i + hold, t_len - 1)

@@ -53,6 +53,9 @@ class TransitionConfig:
       goal_distance_mean_m, goal_distance_std_m: hindsight goal distance ~ N(mean, std) of path
         ahead (m; ours: 10 +- 5).
       goal_distance_min_m: lower truncation of that distance (m; ours: 1.0).
+      final_goal_share: probability that a stretch's goal is the episode's last recorded position
+        instead (the drive's own destination, HER's "final" strategy; ours: 0, every goal at
+        that distance ahead).
       hold_frames: (min, max) frames a goal is held, sampled uniformly (ours: 10..50, 2-10 s at
         SCAND's 5 Hz frames).
       goal_tolerance_m: s_t+1 this close to the goal ends the stretch with done = 1 (m; ours: 0.5).
@@ -72,6 +75,7 @@ class TransitionConfig:
     goal_distance_mean_m: float = 10.0
     goal_distance_std_m: float = 5.0
     goal_distance_min_m: float = 1.0
+    final_goal_share: float = 0.0
     hold_frames: tuple[int, int] = (10, 50)
     goal_tolerance_m: float = 0.5
     grid_augmentation: bool = False
@@ -85,6 +89,8 @@ class TransitionConfig:
         object.__setattr__(self, "hold_frames", tuple(int(h) for h in self.hold_frames))
         if not 1 <= self.hold_frames[0] <= self.hold_frames[1]:
             raise ValueError(f"TransitionConfig.hold_frames: need 1 <= min <= max, got {self.hold_frames}")
+        if not (isinstance(self.final_goal_share, (int, float)) and 0.0 <= self.final_goal_share <= 1.0):
+            raise ValueError(f"TransitionConfig.final_goal_share: a probability in [0, 1], got {self.final_goal_share!r}")
 
     @property
     def action_scale(self) -> ActionScale:
