@@ -149,13 +149,24 @@ def test_the_action_is_the_twist_that_moves_the_robot_to_the_next_frame(tmp_path
 def test_final_goal_share_aims_stretches_at_the_last_pose():
     n = 200
     pose = np.stack([np.arange(n) * 0.25, np.zeros(n), np.zeros(n)], -1)
-    base = TransitionConfig(hold_frames=(5, 20))
-    g0, d0 = hindsight_goals(pose, base, np.random.default_rng(0))
-    # A share of 0 draws nothing extra: the goals of before, bit for bit.
-    g_zero, d_zero = hindsight_goals(pose, TransitionConfig(hold_frames=(5, 20), final_goal_share=0.0),
-                                     np.random.default_rng(0))
-    np.testing.assert_array_equal(g_zero, g0)
-    np.testing.assert_array_equal(d_zero, d0)
+    # A share of 0 draws nothing extra: the goals of the distance rule alone, bit for bit, against
+    # a reference that makes only that rule's draws (one normal and one integer per stretch).
+    rng = np.random.default_rng(0)
+    ref, i = np.zeros((n - 1, 2)), 0
+    while i < n - 1:
+        left = (n - 1 - i) * 0.25
+        dist = float(np.clip(rng.normal(10.0, 5.0), min(1.0, left), left))
+        j = min(max(int(np.ceil(i + dist / 0.25 - 1e-6)), i + 1), n - 1)
+        end, t = min(i + int(rng.integers(5, 21)), n - 1), i
+        while t < end:
+            ref[t] = pose[j, :2]
+            t += 1
+            if abs(pose[t, 0] - pose[j, 0]) <= 0.5:
+                break
+        i = t
+    g0, _ = hindsight_goals(pose, TransitionConfig(hold_frames=(5, 20), final_goal_share=0.0),
+                            np.random.default_rng(0))
+    np.testing.assert_array_equal(g0, ref)
     # A share of 1: every goal is the last recorded position, reached (done) only at the last step.
     g1, d1 = hindsight_goals(pose, TransitionConfig(hold_frames=(5, 20), final_goal_share=1.0),
                              np.random.default_rng(0))
