@@ -359,11 +359,16 @@ def stage_answer(ctx: BenchmarkContext) -> dict:
 GEOMNET_BUNDLE = ("bundles", "geomnet.msgpack")
 
 
-def encoder_weights(ctx: BenchmarkContext) -> str | None:
-    """The weights the preset's encoder reads: the run's own GeomNet bundle, else `--weights`."""
+def _reads_geomnet(preset) -> bool:
+    """Whether the preset's encoder is a GeomNet the run trains (imported here: the module pulls in flax)."""
     from halo_jax.nn.geomnet import GEOMNET_ENCODER
 
-    return str(ctx.path(*GEOMNET_BUNDLE)) if ctx.preset.encoder == GEOMNET_ENCODER else ctx.weights
+    return preset.encoder == GEOMNET_ENCODER
+
+
+def encoder_weights(ctx: BenchmarkContext) -> str | None:
+    """The weights the preset's encoder reads: the run's own GeomNet bundle, else `--weights`."""
+    return str(ctx.path(*GEOMNET_BUNDLE)) if _reads_geomnet(ctx.preset) else ctx.weights
 
 
 def make_encoder(preset, weights: str | None = None):
@@ -372,9 +377,8 @@ def make_encoder(preset, weights: str | None = None):
     the renderer's geometry pooled per patch)."""
     from halo_jax.benchmark.presets import PRIVILEGED_ENCODER
     from halo_jax.nn.encoders import DINOV2_ENCODERS, PATCHPROJ_ENCODERS, PatchProjEncoder, patchproj_config
-    from halo_jax.nn.geomnet import GEOMNET_ENCODER
 
-    if preset.encoder == GEOMNET_ENCODER:
+    if _reads_geomnet(preset):
         from halo_jax.export import load_encoder_bundle
 
         enc = load_encoder_bundle(weights)
@@ -885,9 +889,7 @@ def preset_stages(preset) -> tuple[str, ...]:
     """The stages a preset runs: every stage but the ladder's policy runs it does not list (and
     VANP's when its evaluation does not run it, and the `encoder` stage but with GeomNet, whose
     training reads the privileged features)."""
-    from halo_jax.nn.geomnet import GEOMNET_ENCODER
-
-    geomnet = preset.encoder == GEOMNET_ENCODER
+    geomnet = _reads_geomnet(preset)
     return tuple(s for s in STAGES if (s not in LADDER_STAGES or LADDER_STAGES[s] in preset.ladder
                                        or (s == "privileged_features" and geomnet))
                  and (s != "policy_vanp" or "vanp" in preset.eval.methods) and (s != "encoder" or geomnet))
@@ -916,9 +918,7 @@ def run_benchmark(preset, out_dir, *, weights: str | None = None, progress: bool
                          f"{manifest.get('preset')!r}); use a new --out")
     if manifest is None and out.exists() and any(out.iterdir()):
         raise InputError(f"--out: {out} is not empty and holds no benchmark manifest; use a new --out")
-    from halo_jax.nn.geomnet import GEOMNET_ENCODER
-
-    if not preset.encoder.startswith("patchproj") and preset.encoder != GEOMNET_ENCODER:  # the run trains it
+    if not preset.encoder.startswith("patchproj") and not _reads_geomnet(preset):  # GeomNet: the run trains it
         make_encoder(preset, weights)  # fail before any work on a missing weights file
     out.mkdir(parents=True, exist_ok=True)
     (out / MARKER_DIR).mkdir(exist_ok=True)
