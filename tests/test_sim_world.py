@@ -110,6 +110,91 @@ def test_time_of_day_is_seeded_and_uniform():
     assert counts.min() > 60, counts  # ~100 in each quarter for a uniform draw
 
 
+def _reflected(world, h):
+    """`world` reflected across y = h / 2 by hand (the valid entries; padding stays where it is)."""
+    w = {k: np.asarray(v).copy() for k, v in vars(world).items()}
+    for name, valid in (("box_center", "box_valid"), ("cyl_center", "cyl_valid"), ("ped_pos", "ped_valid")):
+        w[name][w[valid], 1] = h - w[name][w[valid], 1]
+    w["box_yaw"][w["box_valid"]] *= -1
+    for name in ("ped_vel", "ped_pref_vel"):
+        w[name][w["ped_valid"], 1] *= -1
+    w["terrain"], w["terrain_rgb"] = w["terrain"][::-1], w["terrain_rgb"][::-1]
+    w["start"] = np.array([w["start"][0], h - w["start"][1], -w["start"][2]], np.float32)
+    w["goal"] = np.array([w["goal"][0], h - w["goal"][1]], np.float32)
+    return w
+
+
+@pytest.mark.parametrize("family", W.TRAIN_FAMILIES)
+def test_a_mirrored_world_is_its_draw_reflected(family):
+    h = W.WorldShape().size_m[1]
+    for seed in range(3):
+        got = {k: np.asarray(v) for k, v in vars(F.make_world(family, seed, mirror=True)).items()}
+        want = _reflected(F.make_world(family, seed), h)
+        for name in want:
+            np.testing.assert_allclose(got[name], want[name], atol=1e-5, err_msg=f"{family} {seed} {name}")
+
+
+def test_evaluation_scenarios_are_never_mirrored():
+    for scenario in W.EVAL_SCENARIOS:
+        with pytest.raises(InputError, match="mirror"):
+            F.make_world(scenario, 0, mirror=True)
+    assert not set(F.HANDED_FAMILIES) & set(W.EVAL_SCENARIOS)
+
+
+def test_bend_side_by_hand():
+    world = F.make_world("plaza", 0)
+    for (sx, sy, yaw), (gx, gy), want in [((1, 1, 0.0), (5, 3), 1), ((1, 1, 0.0), (5, -3), -1), ((1, 1, 0.0), (9, 1), 0),
+                                          ((5, 5, np.pi / 2), (2, 9), 1), ((5, 5, np.pi), (1, 8), -1)]:
+        w = world.replace(start=np.array([sx, sy, yaw], np.float32), goal=np.array([gx, gy], np.float32))
+        assert F.bend_side(w) == want, ((sx, sy, yaw), (gx, gy))
+
+
+def test_training_worlds_mirror_every_second_bent_world_of_each_handed_family():
+    rows = [(W.TRAIN_FAMILIES[i % 4], 100 + i) for i in range(40)]
+    got = F.training_worlds(rows)
+    # The reference, by hand: count each handed family's bent draws, mirror the even-numbered ones.
+    counts = {}
+    for (family, seed), world in zip(rows, got):
+        drawn = F.make_world(family, seed)
+        if family in F.HANDED_FAMILIES and F.bend_side(drawn) != 0:
+            assert F.bend_side(drawn) == 1  # every generator's bend turns left
+            counts[family] = counts.get(family, 0) + 1
+            want = F.make_world(family, seed, mirror=counts[family] % 2 == 0)
+        else:
+            want = drawn
+        assert _leaves_equal(world, want), (family, seed)
+    for family in F.HANDED_FAMILIES:
+        sides = [F.bend_side(w) for (f, _), w in zip(rows, got) if f == family]
+        assert counts[family] >= 4 and abs(sides.count(1) - sides.count(-1)) <= 1, (family, sides)
+
+
+def test_a_mirrored_world_renders_the_mirror_image():
+    """A camera at the reflected pose in the reflected hallway sees the left-right flip of the
+    unmirrored view (geometry: depth and surface class per pixel)."""
+    from halo_jax.sim.render import default_camera, render_geometry
+
+    camera = default_camera("jackal", 56)
+    h = W.WorldShape().size_m[1]
+    plain = F.make_world("corridor", 3)
+    mirrored = F.make_world("corridor", 3, mirror=True)
+    pose = np.array([6.0, float(plain.start[1]) + 0.3, 0.4], np.float32)
+    depth, surface = map(np.asarray, render_geometry(plain, pose, camera))
+    pose_m = np.array([6.0, h - pose[1], -0.4], np.float32)
+    depth_m, surface_m = map(np.asarray, render_geometry(mirrored, pose_m, camera))
+    # The optical axis passes through column cx - 1/2 (pixel centres at u + 1/2), so column u's
+    # mirror is column 2 (cx - 1/2) - u: columns 1..55 against 55..1 for this camera.
+    axis = camera.cx - 0.5
+    assert axis == int(axis)
+    u = np.arange(1, camera.width)
+    surface, depth = surface[:, u], depth[:, u]
+    surface_m, depth_m = surface_m[:, (2 * axis - u).astype(int)], depth_m[:, (2 * axis - u).astype(int)]
+    same = surface_m == surface
+    assert same.mean() > 0.995, same.mean()  # an edge may fall on either side of a pixel centre
+    finite = np.isfinite(depth) & same
+    np.testing.assert_allclose(depth_m[finite], depth[finite], rtol=1e-4, atol=1e-4)
+    assert len(np.unique(surface)) >= 3  # walls, floor and sky: not a blank frame
+
+
 def test_bad_inputs():
     with pytest.raises(InputError, match="family"):
         F.make_world("moon", 0)

@@ -258,7 +258,7 @@ def stage_simulate(ctx: BenchmarkContext) -> dict:
     from halo_jax.sim.expert import ExpertConfig, run_danger, run_expert
     from halo_jax.sim.loop import SimConfig
     from halo_jax.sim.record import record_drive
-    from halo_jax.sim.families import make_world, relight, time_of_day
+    from halo_jax.sim.families import relight, time_of_day, training_worlds
     from halo_jax.sim.world import TRAIN_FAMILIES, stack_worlds, unstack_world
 
     p = ctx.preset
@@ -279,8 +279,10 @@ def stage_simulate(ctx: BenchmarkContext) -> dict:
             if not rows:
                 advance()
                 continue
-            worlds = stack_worlds([_drive_world(d, robot, relight(make_world(fam, seed), hour(seed)), seed)
-                                   for _, fam, seed in rows])
+            # Every second bent sidewalk and corridor of the kind mirrored: bends both ways.
+            layouts = training_worlds([(fam, seed) for _, fam, seed in rows])
+            worlds = stack_worlds([_drive_world(d, robot, relight(w, hour(seed)), seed)
+                                   for w, (_, _, seed) in zip(layouts, rows)])
             if kind == "expert":
                 final, trace = run_expert(worlds, _key(p.seed, 2), robot, cfg, expert)
                 if d.oncoming_walkers:

@@ -1,7 +1,8 @@
 """World families: seeded generators of the training families and the evaluation scenarios.
 
 Generators are seeded NumPy code on the host (`make_world(family, seed)`); worlds are made once
-per trial, outside jitted code. Training families: 'sidewalk', 'plaza', 'corridor', 'street'.
+per trial, outside jitted code. Training families: 'sidewalk', 'plaza', 'corridor', 'street'
+(`training_worlds` mirrors every second bent sidewalk and corridor, so their bends turn both ways).
 Evaluation scenarios mirroring the paper's Table 1: 'eval_crosswalk' (outdoor crosswalk with
 pedestrians), 'eval_lowlight' (low-light pavement with pedestrians), 'eval_glass_hallway'
 (indoor hallway with glass walls and pedestrians). A family is written on a `WorldBuilder`,
@@ -19,8 +20,8 @@ from halo_jax.errors import InputError
 from halo_jax.sim.world import (CROSSWALK, EVAL_SCENARIOS, FAMILIES, FLOOR, GRASS, ROAD, SIDEWALK,
                                 TRAIN_FAMILIES, World, WorldShape)
 
-__all__ = ["WorldBuilder", "make_world", "relight", "time_of_day", "add_oncoming_walkers", "FAMILIES", "TRAIN_FAMILIES",
-           "EVAL_SCENARIOS"]
+__all__ = ["WorldBuilder", "make_world", "training_worlds", "bend_side", "HANDED_FAMILIES", "relight", "time_of_day",
+           "add_oncoming_walkers", "FAMILIES", "TRAIN_FAMILIES", "EVAL_SCENARIOS"]
 
 # Base colours (RGB 0..255, ours).
 _PALETTE = np.array([[74, 122, 52], [168, 166, 158], [58, 58, 64], [58, 58, 64], [186, 168, 140]], np.float32)
@@ -90,7 +91,19 @@ class WorldBuilder:
         rgb = self.rng.uniform(30, 220, size=3)
         self.peds.append((x, y, vx, vy, self.rng.uniform(0.22, 0.28), self.rng.uniform(1.55, 1.85), *rgb / 255.0))
 
-    def build(self, *, start, goal, family: str, light=1.0, noise=0.0, sky=None) -> World:
+    def _mirror(self, terrain, terrain_rgb, start, goal):
+        # Row r's cells lie at y = (r + 1/2) cell_m, so reversing the rows maps y to H - y exactly.
+        h = self.shape.size_m[1]
+        self.boxes = [(cx, h - cy, hx, hy, -yaw, *rest) for cx, cy, hx, hy, yaw, *rest in self.boxes]
+        self.cyls = [(cx, h - cy, *rest) for cx, cy, *rest in self.cyls]
+        self.peds = [(x, h - y, vx, -vy, *rest) for x, y, vx, vy, *rest in self.peds]
+        (sx, sy, syaw), (gx, gy) = start, goal
+        return terrain[::-1].copy(), terrain_rgb[::-1].copy(), (sx, h - sy, -syaw), (gx, h - gy)
+
+    def build(self, *, start, goal, family: str, light=1.0, noise=0.0, sky=None, mirror=False) -> World:
+        """Pad the scene into a `World`; `mirror` reflects the finished scene (terrain, its colours,
+        every obstacle and walker, start and goal) across the map's middle line y = H / 2, which
+        turns a left bend into a right bend and leaves everything else as it was."""
         s = self.shape
         # Nobody starts on top of the robot: walkers near the start move on along their way.
         peds = []
@@ -126,6 +139,9 @@ class WorldBuilder:
         rgb[(self.terrain == FLOOR) & (tx | ty)] *= 0.85
         rgb[self.stripes] = [232, 232, 226]
         terrain_rgb = np.clip(rgb, 0, 255).astype(np.uint8)
+        terrain = self.terrain
+        if mirror:
+            terrain, terrain_rgb, start, goal = self._mirror(terrain, terrain_rgb, start, goal)
 
         def pad(rows_, width, count, fill):
             out = np.tile(np.asarray(fill, np.float32), (count, 1))
@@ -140,7 +156,7 @@ class WorldBuilder:
             sky = DAY_SKY
         f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
         return World(
-            terrain=jnp.asarray(self.terrain, jnp.int32), terrain_rgb=jnp.asarray(terrain_rgb),
+            terrain=jnp.asarray(terrain, jnp.int32), terrain_rgb=jnp.asarray(terrain_rgb),
             origin=f32([0.0, 0.0]), cell_m=f32(s.cell_m),
             box_center=f32(b[:, 0:2]), box_half=f32(b[:, 2:4]), box_yaw=f32(b[:, 4]), box_height=f32(b[:, 5]),
             box_rgb=f32(b[:, 6:9]), box_valid=jnp.arange(s.max_boxes) < nb,
@@ -170,7 +186,8 @@ def _walker(b: WorldBuilder, lane_y, x_range, speed_range=(0.5, 1.3), direction=
 
 
 def _sidewalk(b: WorldBuilder):
-    """Sidewalk through grass, straight or with one right-angle bend; bushes and poles at its edges."""
+    """Sidewalk through grass, straight or with one right-angle bend (drawn to the left;
+    `training_worlds` mirrors every second bent one); bushes and poles at its edges."""
     rng = b.rng
     w = rng.uniform(2.6, 3.4)
     y0 = rng.uniform(5.0, 7.0)
@@ -248,7 +265,8 @@ def _plaza(b: WorldBuilder):
 
 
 def _corridor(b: WorldBuilder, glass_prob=0.3):
-    """Indoor hallway with one bend: walls, furniture along the walls, pillars, sometimes glass panes."""
+    """Indoor hallway with one bend (drawn to the left; `training_worlds` mirrors every second one):
+    walls, furniture along the walls, pillars, sometimes glass panes."""
     rng = b.rng
     b.terrain[:] = FLOOR
     w = rng.uniform(2.6, 3.6)
@@ -404,6 +422,11 @@ _GENERATORS = {
     "eval_lowlight": (_eval_lowlight, dict(light=0.3, noise=0.05, sky=[[12, 14, 30], [40, 40, 60]])),
     "eval_glass_hallway": (_eval_glass_hallway, dict(light=0.85, sky=[[200, 198, 192], [225, 222, 215]])),
 }
+# The training families whose generators draw a bend to one side (the left, seen from the start):
+# `training_worlds` mirrors every second bent world of each, so a policy's data turn both ways, as
+# a campus's do. The street is handed neither way (its start and goal sides are drawn), the plaza
+# is symmetric, and no evaluation scenario is ever mirrored.
+HANDED_FAMILIES = ("sidewalk", "corridor")
 # The generators cover exactly the families the `World` type names, in its index order.
 assert tuple(_GENERATORS) == FAMILIES, (tuple(_GENERATORS), FAMILIES)
 
@@ -430,23 +453,55 @@ def relight(world: World, t: float) -> World:
                          sky_rgb=jnp.asarray(lerp(world.sky_rgb, np.asarray(NIGHT_SKY) / 255.0), jnp.float32))
 
 
-def make_world(family: str, seed: int, shape: WorldShape = WorldShape()) -> World:
+def make_world(family: str, seed: int, shape: WorldShape = WorldShape(), *, mirror: bool = False) -> World:
     """A seeded world of the given family (host NumPy; the same seed gives the same world).
 
     Args:
       family: one of FAMILIES (TRAIN_FAMILIES or EVAL_SCENARIOS).
       seed: integer seed.
       shape: array sizes (static; the default fits every family).
+      mirror: reflect the world across the map's middle line y = H / 2 (a training family's left
+        bend becomes a right bend; `training_worlds` decides which); never an evaluation scenario.
     Returns:
       World with arrays of the sizes in `shape`.
     """
     if family not in _GENERATORS:
         raise InputError(f"family: unknown world family {family!r}; expected one of {', '.join(FAMILIES)}")
+    if mirror and family in EVAL_SCENARIOS:
+        raise InputError(f"mirror: the evaluation scenario {family!r} is never mirrored")
     gen, extra = _GENERATORS[family]
     rng = np.random.default_rng([int(seed), FAMILIES.index(family)])
     b = WorldBuilder(shape, rng)
     start, goal = gen(b)
-    return b.build(start=start, goal=goal, family=family, **extra)
+    return b.build(start=start, goal=goal, family=family, mirror=mirror, **extra)
+
+
+def bend_side(world: World) -> int:
+    """Which way a world's drive turns, seen from the start's heading: +1 when the goal lies to the
+    left, -1 to the right, 0 dead ahead (within 1 mm)."""
+    sx, sy, yaw = np.asarray(world.start, np.float64)
+    gx, gy = np.asarray(world.goal, np.float64)
+    lateral = math.cos(yaw) * (gy - sy) - math.sin(yaw) * (gx - sx)
+    return 0 if abs(lateral) < 1e-3 else (1 if lateral > 0 else -1)
+
+
+def training_worlds(rows, shape: WorldShape = WorldShape()) -> list[World]:
+    """The worlds of a list of training drives `rows` [(family, seed), ...], in order.
+
+    A handed family's generator (`HANDED_FAMILIES`) always bends left; of its bent worlds in
+    `rows`, every second one is mirrored (the 2nd, 4th, ... of each family), so the bends of any
+    list of drives turn right as often as left, to within one per family (ours). Straight worlds
+    and the other families come as `make_world` draws them.
+    """
+    worlds, bent = [], {}
+    for family, seed in rows:
+        world = make_world(family, seed, shape)
+        if family in HANDED_FAMILIES and bend_side(world) != 0:
+            bent[family] = bent.get(family, 0) + 1
+            if bent[family] % 2 == 0:
+                world = make_world(family, seed, shape, mirror=True)
+        worlds.append(world)
+    return worlds
 
 
 def add_oncoming_walkers(world: World, path, count: int, rng: np.random.Generator, dt: float, *,
