@@ -143,8 +143,9 @@ def test_evaluation_scenarios_are_never_mirrored():
 
 def test_bend_side_by_hand():
     world = F.make_world("plaza", 0)
-    for (sx, sy, yaw), (gx, gy), want in [((1, 1, 0.0), (5, 3), 1), ((1, 1, 0.0), (5, -3), -1), ((1, 1, 0.0), (9, 1), 0),
-                                          ((5, 5, np.pi / 2), (2, 9), 1), ((5, 5, np.pi), (1, 8), -1)]:
+    cases = [((1, 1, 0.0), (5, 3), 1), ((1, 1, 0.0), (5, -3), -1), ((1, 1, 0.0), (9, 1), 0),
+             ((5, 5, np.pi / 2), (2, 9), 1), ((5, 5, np.pi), (1, 8), -1)]
+    for (sx, sy, yaw), (gx, gy), want in cases:
         w = world.replace(start=np.array([sx, sy, yaw], np.float32), goal=np.array([gx, gy], np.float32))
         assert F.bend_side(w) == want, ((sx, sy, yaw), (gx, gy))
 
