@@ -845,3 +845,43 @@ def test_lowlight_ablation_drives_the_runs_lowlight_trials_and_varies_only_its_w
     assert np.array_equal(np.asarray(lit.sky_rgb), np.asarray(w.sky_rgb))
     assert mod.main(["--run", str(out), "--methods", "privileged_iql"]) == 2
     assert mod.main(["--run", str(out), "--robot", "spot"]) == 2
+
+
+def test_reward_terms_split_the_runs_halo_reward(tiny_run, load_script, tmp_path, capsys):
+    """experiments/reward_terms.py on the tiny run: its goal terms are the hand value on a hand-made
+    transition, they and the learned term give every relabelled reward back, its statistics are the
+    arrays' own, and a damaged offline set is one line naming it, exit 2 (the other refusals:
+    test_experiments.py)."""
+    from halo_jax.export import load_reward
+    from halo_jax.rl.rewards import RewardConfig
+
+    mod = load_script("experiments/reward_terms.py")
+    cfg = RewardConfig(kind="halo")
+    # Standing still 3 m behind and 4 m beside the goal: d_goal 5 m, heading error atan2(4, 3).
+    still = mod.goal_terms_fn(cfg)(np.zeros((1, 1, 2), np.float32), np.array([[3.0, 4.0]], np.float32),
+                                   np.zeros((1, 2), np.float32))
+    assert still[0, 0] == pytest.approx(-(cfg.weights.goal * 5.0 + cfg.weights.head * np.arctan2(4.0, 3.0)), abs=1e-5)
+
+    out, _, _ = tiny_run
+    ctx = mod.load_run(out)
+    assert sorted(ctx["sets"]) == list(get_preset("tiny").seed_list) and set(ctx["others"]) == {"her", "oracle"}
+    got = mod.reward_terms(ctx, frames=8)
+    assert got["frames_in_the_grid_check"] == 8
+    for s, t in ctx["sets"].items():
+        row = got["seeds"][str(s)]
+        assert row["max_abs_error"] < 1e-4 and row["transitions"] == len(t)
+        learned = cfg.halo_weight * np.asarray(load_reward(ctx["bundles"][s]).score(
+            ctx["bank"][t.frame], t.action[:, None, :]))[:, 0]
+        assert row["std_learned_term"] == pytest.approx(float(learned.std()), rel=1e-4)
+        assert row["goal_terms_share_of_variance"] == pytest.approx(
+            float(np.var(t.reward - learned) / np.var(t.reward)), rel=1e-3)
+        assert row["corr_with_her"] == pytest.approx(float(np.corrcoef(t.reward, ctx["others"]["her"].reward)[0, 1]))
+        assert 0.0 <= row["grid_same_best_candidate"] <= 1.0 and row["grid_std_goal_terms"] > 0.0
+    assert got["mean"]["std_goal_terms"] == pytest.approx(np.mean([r["std_goal_terms"] for r in got["seeds"].values()]))
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    (copy / "offline" / "halo_seed0.npz").write_bytes(b"not a zip")
+    capsys.readouterr()
+    assert mod.main(["--run", str(copy)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "halo_seed0.npz" in err[0] and "Traceback" not in err[0]

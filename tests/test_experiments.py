@@ -1,6 +1,7 @@
 """The input checks of the scripts under experiments/ and data_tools/ (their full runs are documented in docs/)."""
 
 import dataclasses
+import json
 import re
 import subprocess
 import sys
@@ -117,6 +118,22 @@ def test_halo_dwa_influence_bad_input_is_one_line_exit_2(tmp_path, bad_input):
                          (["--run", tmp_path / "half", "--lambda-halo", "nan"], "--lambda-halo")):
         bad_input.check(args, script="experiments/halo_dwa_influence.py", inputs=[tmp_path / "half"],
                         match=re.escape(needle))
+
+
+def test_reward_terms_bad_input_is_one_line_exit_2(tmp_path, bad_input):
+    """No finished run, a run without HALO relabelling, a frame count below 1: one line naming
+    it, exit 2 (the split itself: test_benchmark_pipeline's test on the tiny run)."""
+    run = tmp_path / "run"
+    (run / "eval").mkdir(parents=True)
+    (run / "manifest.json").write_text(json.dumps({"preset": "tiny", "config": {"eval": {}}}))
+    (run / "eval" / "results.json").write_text(json.dumps(
+        {"scenarios": [], "trials": 1, "robots": [], "robot_seeds": {}}))
+    (run / "eval" / "worlds.npz").write_bytes(b"")
+    for args, needle in ((["--run", tmp_path / "none"], "manifest.json: missing"),
+                         (["--run", run], "no halo_seed<s>.npz"),
+                         (["--run", run, "--frames", "0"], "--frames"),
+                         (["--run", run, "--frames", "x"], "--frames")):
+        bad_input.check(args, script="experiments/reward_terms.py", inputs=[run], match=re.escape(needle))
 
 
 def test_encoder_noise_bad_input_is_one_line_exit_2(capsys, load_script):

@@ -1,0 +1,147 @@
+"""What the learned term adds to the goal terms of the HALO reward, in a finished run's data.
+
+    python experiments/reward_terms.py --run results/standard [--frames 1024]
+
+The HALO reward that relabels the policies' transitions is r = -(w_goal d_goal + w_head theta_err)
++ lambda_halo R_HALO(s, a) (`halo_jax.rl.rewards`, the paper's weights). For each seed's relabelled
+set (`offline/halo_seed<s>.npz`, its training part) this splits r into the goal terms and the
+learned term and prints (JSON):
+
+- over the transitions: each term's standard deviation, the share of r's variance that the goal
+  terms carry, and r's correlation with the hand-engineered reward (`offline/her.npz`) and the
+  oracle reward (`offline/oracle.npz`) of the same transitions;
+- within a frame, over the reward model's candidate grid around the recorded action (`--frames`
+  frames drawn without replacement, the same for every seed): each term's standard deviation
+  across the candidates (mean over the frames) and the share of frames whose best candidate is
+  the same with and without the learned term.
+
+The split is checked: the goal terms plus lambda_halo R_HALO of the seed's reward bundle give the
+relabelled reward back (`max_abs_error`, float rounding). Bad input (no finished run, a missing or
+damaged offline set or bundle, `--frames` below 1) is one stderr line and exit code 2.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from halo_jax.errors import InputError, OneLineParser, count
+
+
+def load_run(run) -> dict:
+    """The run's relabelled HALO sets, their feature bank and bundles: -> dict; InputError names
+    what is missing or unreadable."""
+    from halo_jax.benchmark.report import read_finished_run
+    from halo_jax.data.features import read_features
+    from halo_jax.rl.transitions import OfflineData
+
+    run = Path(run)
+    manifest, _ = read_finished_run(run)
+    seeds = sorted(int(p.stem.removeprefix("halo_seed")) for p in (run / "offline").glob("halo_seed*.npz")
+                   if p.stem.removeprefix("halo_seed").isdigit())
+    if not seeds:
+        raise InputError(f"{run / 'offline'}: no halo_seed<s>.npz (the run has no HALO relabelling)")
+    index = run / "episodes" / "index.json"
+    try:
+        dirs = [run / "episodes" / e["episode"] for e in json.loads(index.read_text())["episodes"]]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise InputError(f"{index}: not the run's episode index ({type(err).__name__}: {err})") from None
+    bank = np.concatenate([np.asarray(read_features(d)[0], np.float32) for d in dirs], 0)
+    from halo_jax.benchmark.presets import get_preset
+
+    scale = get_preset(manifest["preset"]).transitions.action_scale
+    sets = {s: OfflineData.load(run / "offline" / f"halo_seed{s}.npz", bank, scale).train for s in seeds}
+    others = {}
+    for name in ("her", "oracle"):
+        path = run / "offline" / f"{name}.npz"
+        if path.is_file():
+            others[name] = OfflineData.load(path, bank, scale).train
+    bundles = {s: run / "bundles" / f"reward_seed{s}.msgpack" for s in seeds}
+    for path in bundles.values():
+        if not path.is_file():
+            raise InputError(f"{path}: missing (the run's reward bundle of that seed)")
+    return {"run": run, "bank": bank, "sets": sets, "others": others, "bundles": bundles}
+
+
+def _same_transitions(a, b) -> bool:
+    return (len(a) == len(b) and np.array_equal(a.frame, b.frame) and np.array_equal(a.goal_xy, b.goal_xy)
+            and np.array_equal(a.action, b.action))
+
+
+def _scores(score, feats, actions, chunk: int = 128) -> np.ndarray:
+    """R_HALO of `actions` (B, A, 2) on `feats` (B, P, d), in chunks of a fixed size (one compile)."""
+    out = []
+    for i in range(0, len(feats), chunk):
+        f, a = feats[i:i + chunk], actions[i:i + chunk]
+        pad = chunk - len(f)
+        if pad:
+            f, a = np.concatenate([f, np.repeat(f[-1:], pad, 0)]), np.concatenate([a, np.repeat(a[-1:], pad, 0)])
+        out.append(np.asarray(score(f, a))[:chunk - pad])
+    return np.concatenate(out, 0)
+
+
+def goal_terms_fn(cfg):
+    """`(actions (B, A, 2), goal_xy (B, 2), prev_action (B, 2)) -> (B, A)`: the HALO reward of
+    `cfg` without its learned term, -(w_goal d_goal + w_head theta_err) of each action's rollout."""
+    import jax.numpy as jnp
+
+    from halo_jax.rl.rewards import make_reward_fn
+
+    fn = make_reward_fn(cfg, robot_width_m=0.0, score=lambda f, a: jnp.zeros(a.shape[:2], jnp.float32))
+    return lambda actions, goal_xy, prev_action: np.asarray(fn(None, actions, goal_xy, None, None, prev_action))
+
+
+def reward_terms(ctx: dict, frames: int = 1024) -> dict:
+    """The split of every seed's HALO reward (see the module docstring)."""
+    from halo_jax.export import load_reward, read_reward_bundle
+    from halo_jax.rl.rewards import RewardConfig
+
+    cfg = RewardConfig(kind="halo")  # the relabel stage's
+    goal_terms = goal_terms_fn(cfg)
+    out = {"run": str(ctx["run"]), "halo_weight": cfg.halo_weight, "frames_in_the_grid_check": None, "seeds": {}}
+    for s, t in ctx["sets"].items():
+        goal = goal_terms(t.action[:, None, :], t.goal_xy, t.prev_action)[:, 0]
+        feats = ctx["bank"][t.frame]
+        scorer = load_reward(ctx["bundles"][s])
+        learned = cfg.halo_weight * _scores(scorer.score, feats, t.action[:, None, :])[:, 0]
+        row = {"transitions": len(t), "max_abs_error": float(np.max(np.abs(goal + learned - t.reward))),
+               "std_goal_terms": float(goal.std()), "std_learned_term": float(learned.std()),
+               "goal_terms_share_of_variance": float(goal.var() / t.reward.var())}
+        for name, other in ctx["others"].items():
+            row[f"corr_with_{name}"] = (float(np.corrcoef(t.reward, other.reward)[0, 1])
+                                        if _same_transitions(t, other) else None)
+        # Within a frame: the candidate grid the reward model ranks, around the recorded action.
+        idx = np.random.default_rng(0).choice(len(t), min(frames, len(t)), replace=False)
+        grid = read_reward_bundle(ctx["bundles"][s])["grid"]
+        cand = np.stack([np.asarray(grid.actions(a), np.float32) for a in t.action[idx]])
+        g = goal_terms(cand, t.goal_xy[idx], t.prev_action[idx])
+        h = cfg.halo_weight * _scores(scorer.score, feats[idx], cand)
+        row.update({"grid_std_goal_terms": float(g.std(1).mean()), "grid_std_learned_term": float(h.std(1).mean()),
+                    "grid_same_best_candidate": float(np.mean(np.argmax(g, 1) == np.argmax(g + h, 1)))})
+        out["frames_in_the_grid_check"] = int(len(idx))
+        out["seeds"][str(s)] = row
+    keys = [k for k, v in next(iter(out["seeds"].values())).items() if isinstance(v, float)]
+    out["mean"] = {k: float(np.mean([r[k] for r in out["seeds"].values()])) for k in keys
+                   if all(r.get(k) is not None for r in out["seeds"].values())}
+    return out
+
+
+def main(argv=None) -> int:
+    ap = OneLineParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--run", required=True, help="a finished benchmark run directory")
+    ap.add_argument("--frames", type=count, default=1024, help="frames of the within-a-frame check")
+    a = ap.parse_args(argv)
+    try:
+        ctx = load_run(a.run)
+        print(json.dumps(reward_terms(ctx, a.frames), indent=1))
+    except InputError as err:
+        print(err, file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
