@@ -465,24 +465,38 @@ def make_world(family: str, seed: int, shape: WorldShape = WorldShape(), *, mirr
     Returns:
       World with arrays of the sizes in `shape`.
     """
-    if family not in _GENERATORS:
-        raise InputError(f"family: unknown world family {family!r}; expected one of {', '.join(FAMILIES)}")
     if mirror and family in EVAL_SCENARIOS:
         raise InputError(f"mirror: the evaluation scenario {family!r} is never mirrored")
-    gen, extra = _GENERATORS[family]
-    rng = np.random.default_rng([int(seed), FAMILIES.index(family)])
-    b = WorldBuilder(shape, rng)
-    start, goal = gen(b)
-    return b.build(start=start, goal=goal, family=family, mirror=mirror, **extra)
+    return _Drawn(family, seed, shape).build(mirror=mirror)
+
+
+class _Drawn:
+    """A family's scene drawn on its builder, not yet built: `build(mirror=...)` makes the World."""
+
+    def __init__(self, family: str, seed: int, shape: WorldShape):
+        if family not in _GENERATORS:
+            raise InputError(f"family: unknown world family {family!r}; expected one of {', '.join(FAMILIES)}")
+        gen, self.extra = _GENERATORS[family]
+        self.family = family
+        self.builder = WorldBuilder(shape, np.random.default_rng([int(seed), FAMILIES.index(family)]))
+        self.start, self.goal = gen(self.builder)
+
+    def build(self, *, mirror: bool = False) -> World:
+        return self.builder.build(start=self.start, goal=self.goal, family=self.family, mirror=mirror, **self.extra)
+
+
+def _side(start, goal) -> int:
+    # Read as the World stores them (float32), so a drawn scene and its World agree.
+    sx, sy, yaw = np.asarray(start, np.float32).astype(np.float64)
+    gx, gy = np.asarray(goal, np.float32).astype(np.float64)
+    lateral = math.cos(yaw) * (gy - sy) - math.sin(yaw) * (gx - sx)
+    return 0 if abs(lateral) < 1e-3 else (1 if lateral > 0 else -1)
 
 
 def bend_side(world: World) -> int:
     """Which way a world's drive turns, seen from the start's heading: +1 when the goal lies to the
     left, -1 to the right, 0 dead ahead (within 1 mm)."""
-    sx, sy, yaw = np.asarray(world.start, np.float64)
-    gx, gy = np.asarray(world.goal, np.float64)
-    lateral = math.cos(yaw) * (gy - sy) - math.sin(yaw) * (gx - sx)
-    return 0 if abs(lateral) < 1e-3 else (1 if lateral > 0 else -1)
+    return _side(world.start, world.goal)
 
 
 def training_worlds(rows, shape: WorldShape = WorldShape()) -> list[World]:
@@ -495,12 +509,12 @@ def training_worlds(rows, shape: WorldShape = WorldShape()) -> list[World]:
     """
     worlds, bent = [], {}
     for family, seed in rows:
-        world = make_world(family, seed, shape)
-        if family in HANDED_FAMILIES and bend_side(world) != 0:
+        scene = _Drawn(family, seed, shape)  # drawn once; its bend is known before it is built
+        mirror = False
+        if family in HANDED_FAMILIES and _side(scene.start, scene.goal) != 0:
             bent[family] = bent.get(family, 0) + 1
-            if bent[family] % 2 == 0:
-                world = make_world(family, seed, shape, mirror=True)
-        worlds.append(world)
+            mirror = bent[family] % 2 == 0
+        worlds.append(scene.build(mirror=mirror))
     return worlds
 
 
