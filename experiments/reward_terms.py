@@ -22,6 +22,7 @@ damaged offline set or bundle, `--frames` below 1) is one stderr line and exit c
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -71,27 +72,24 @@ def _same_transitions(a, b) -> bool:
             and np.array_equal(a.action, b.action))
 
 
-def _scores(score, feats, actions, chunk: int = 128) -> np.ndarray:
-    """R_HALO of `actions` (B, A, 2) on `feats` (B, P, d), in chunks of a fixed size (one compile)."""
-    out = []
-    for i in range(0, len(feats), chunk):
-        f, a = feats[i:i + chunk], actions[i:i + chunk]
-        pad = chunk - len(f)
-        if pad:
-            f, a = np.concatenate([f, np.repeat(f[-1:], pad, 0)]), np.concatenate([a, np.repeat(a[-1:], pad, 0)])
-        out.append(np.asarray(score(f, a))[:chunk - pad])
-    return np.concatenate(out, 0)
-
-
 def goal_terms_fn(cfg):
-    """`(actions (B, A, 2), goal_xy (B, 2), prev_action (B, 2)) -> (B, A)`: the HALO reward of
-    `cfg` without its learned term, -(w_goal d_goal + w_head theta_err) of each action's rollout."""
+    """The HALO reward of `cfg` without its learned term, -(w_goal d_goal + w_head theta_err) of
+    each action's rollout, as a `make_reward_fn` reward for `relabel`."""
     import jax.numpy as jnp
 
     from halo_jax.rl.rewards import make_reward_fn
 
-    fn = make_reward_fn(cfg, robot_width_m=0.0, score=lambda f, a: jnp.zeros(a.shape[:2], jnp.float32))
-    return lambda actions, goal_xy, prev_action: np.asarray(fn(None, actions, goal_xy, None, None, prev_action))
+    return make_reward_fn(cfg, robot_width_m=0.0, score=lambda f, a: jnp.zeros(a.shape[:2], jnp.float32))
+
+
+def _rewards(t, bank, reward_fn, cfg, grid_actions=None) -> np.ndarray:
+    """`reward_fn`'s rewards of t's recorded actions (N,), or of `grid_actions` (N, G, 2) around
+    them (N, G), through `halo_jax.rl.rewards.relabel` (its fixed-size chunks)."""
+    from halo_jax.rl.rewards import relabel
+
+    if grid_actions is None:
+        return relabel(t, bank, reward_fn, cfg).reward
+    return relabel(dataclasses.replace(t, grid_actions=grid_actions), bank, reward_fn, cfg).grid_rewards
 
 
 def reward_terms(ctx: dict, frames: int = 1024) -> dict:
@@ -103,10 +101,13 @@ def reward_terms(ctx: dict, frames: int = 1024) -> dict:
     goal_terms = goal_terms_fn(cfg)
     out = {"run": str(ctx["run"]), "halo_weight": cfg.halo_weight, "frames_in_the_grid_check": None, "seeds": {}}
     for s, t in ctx["sets"].items():
-        goal = goal_terms(t.action[:, None, :], t.goal_xy, t.prev_action)[:, 0]
-        feats = ctx["bank"][t.frame]
-        scorer = load_reward(ctx["bundles"][s])
-        learned = cfg.halo_weight * _scores(scorer.score, feats, t.action[:, None, :])[:, 0]
+        score = load_reward(ctx["bundles"][s]).score
+
+        def learned_term(feats, actions, *_):
+            return cfg.halo_weight * np.asarray(score(feats, actions), np.float32)
+
+        goal = _rewards(t, ctx["bank"], goal_terms, cfg)
+        learned = _rewards(t, ctx["bank"], learned_term, cfg)
         row = {"transitions": len(t), "max_abs_error": float(np.max(np.abs(goal + learned - t.reward))),
                "std_goal_terms": float(goal.std()), "std_learned_term": float(learned.std()),
                "goal_terms_share_of_variance": float(goal.var() / t.reward.var())}
@@ -116,9 +117,10 @@ def reward_terms(ctx: dict, frames: int = 1024) -> dict:
         # Within a frame: the candidate grid the reward model ranks, around the recorded action.
         idx = np.random.default_rng(0).choice(len(t), min(frames, len(t)), replace=False)
         grid = read_reward_bundle(ctx["bundles"][s])["grid"]
-        cand = np.stack([np.asarray(grid.actions(a), np.float32) for a in t.action[idx]])
-        g = goal_terms(cand, t.goal_xy[idx], t.prev_action[idx])
-        h = cfg.halo_weight * _scores(scorer.score, feats[idx], cand)
+        sub = t.select(idx)
+        cand = np.stack([np.asarray(grid.actions(a), np.float32) for a in sub.action])
+        g = _rewards(sub, ctx["bank"], goal_terms, cfg, cand)
+        h = _rewards(sub, ctx["bank"], learned_term, cfg, cand)
         row.update({"grid_std_goal_terms": float(g.std(1).mean()), "grid_std_learned_term": float(h.std(1).mean()),
                     "grid_same_best_candidate": float(np.mean(np.argmax(g, 1) == np.argmax(g + h, 1)))})
         out["frames_in_the_grid_check"] = int(len(idx))

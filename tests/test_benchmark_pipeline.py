@@ -858,8 +858,8 @@ def test_reward_terms_split_the_runs_halo_reward(tiny_run, load_script, tmp_path
     mod = load_script("experiments/reward_terms.py")
     cfg = RewardConfig(kind="halo")
     # Standing still, the goal 3 m ahead and 4 m to the left: d_goal 5 m, heading error atan2(4, 3).
-    still = mod.goal_terms_fn(cfg)(np.zeros((1, 1, 2), np.float32), np.array([[3.0, 4.0]], np.float32),
-                                   np.zeros((1, 2), np.float32))
+    still = np.asarray(mod.goal_terms_fn(cfg)(None, np.zeros((1, 1, 2), np.float32), np.array([[3.0, 4.0]], np.float32),
+                                              None, None, np.zeros((1, 2), np.float32)))
     assert still[0, 0] == pytest.approx(-(cfg.weights.goal * 5.0 + cfg.weights.head * np.arctan2(4.0, 3.0)), abs=1e-5)
 
     out, _, _ = tiny_run
