@@ -15,6 +15,10 @@
 `--pooling grid` lets them read the patches in their grid order instead of their mean (`NetworkConfig.pooling`),
 `--pooling mean_grid` in their grid order beside their mean;
 `--grid-side 2` sets how many cells per side that grid keeps (`NetworkConfig.grid_side`);
+`--halo-weight 1` sets lambda_halo of the offline policies' HALO and oracle rewards (`BenchmarkPreset.halo_weight`,
+paper: 1/5; HALO + DWA keeps its own);
+`--grid-augmentation` stores every frame's grid actions with their rewards for the critics
+(`TransitionConfig.grid_augmentation`);
 `--reward-schedule 12 2 10` trains the reward models 12 epochs: a 2-epoch warm-up, then a 10-epoch
 cosine cycle (the standard preset's schedule on its previous 24 + 12 drives).
 Changes only what is asked (every other value is the preset's), records the changes in the run's
@@ -98,6 +102,12 @@ def _variant(p, a):
     if a.grid_side is not None:
         p = dataclasses.replace(p, networks=dataclasses.replace(p.networks, grid_side=a.grid_side))
         changes["networks.grid_side"] = a.grid_side
+    if a.halo_weight is not None:
+        p = dataclasses.replace(p, halo_weight=a.halo_weight)
+        changes["halo_weight"] = a.halo_weight
+    if a.grid_augmentation:
+        p = dataclasses.replace(p, transitions=dataclasses.replace(p.transitions, grid_augmentation=True))
+        changes["transitions.grid_augmentation"] = True
     return p, changes
 
 
@@ -133,6 +143,11 @@ def _parser() -> OneLineParser:
                     help="NetworkConfig.pooling: how the policy, V and pooled-Q networks read the patches")
     ap.add_argument("--grid-side", type=count, default=None, metavar="N",
                     help="NetworkConfig.grid_side: cells per side of the grid with --pooling grid or mean_grid")
+    ap.add_argument("--halo-weight", type=float, default=None, metavar="W",
+                    help="BenchmarkPreset.halo_weight: lambda_halo of the offline policies' HALO and oracle "
+                    "rewards (paper: 1/5)")
+    ap.add_argument("--grid-augmentation", action="store_true",
+                    help="TransitionConfig.grid_augmentation: the critics also learn every frame's grid actions")
     ap.add_argument("--no-progress", action="store_true")
     return ap
 

@@ -53,7 +53,8 @@ def load_run(run) -> dict:
     bank = np.concatenate([np.asarray(read_features(d)[0], np.float32) for d in dirs], 0)
     from halo_jax.benchmark.presets import get_preset
 
-    scale = get_preset(manifest["preset"]).transitions.action_scale
+    preset = get_preset(manifest["preset"])
+    scale = preset.transitions.action_scale
     sets = {s: OfflineData.load(run / "offline" / f"halo_seed{s}.npz", bank, scale).train for s in seeds}
     others = {}
     for name in ("her", "oracle"):
@@ -64,7 +65,10 @@ def load_run(run) -> dict:
     for path in bundles.values():
         if not path.is_file():
             raise InputError(f"{path}: missing (the run's reward bundle of that seed)")
-    return {"run": run, "bank": bank, "sets": sets, "others": others, "bundles": bundles}
+    # The weight the run relabelled with (a variant's, or the paper's when its config leaves it out).
+    weight = manifest["config"].get("halo_weight", preset.halo_weight)
+    return {"run": run, "bank": bank, "sets": sets, "others": others, "bundles": bundles,
+            "reward_config": dataclasses.replace(preset.reward_config("halo"), halo_weight=weight)}
 
 
 def _same_transitions(a, b) -> bool:
@@ -95,9 +99,7 @@ def _rewards(t, bank, reward_fn, cfg, grid_actions=None) -> np.ndarray:
 def reward_terms(ctx: dict, frames: int = 1024) -> dict:
     """The split of every seed's HALO reward (see the module docstring)."""
     from halo_jax.export import load_reward, read_reward_bundle
-    from halo_jax.rl.rewards import RewardConfig
-
-    cfg = RewardConfig(kind="halo")  # the relabel stage's
+    cfg = ctx["reward_config"]  # the relabel stage's
     goal_terms = goal_terms_fn(cfg)
     out = {"run": str(ctx["run"]), "halo_weight": cfg.halo_weight, "frames_in_the_grid_check": None, "seeds": {}}
     for s, t in ctx["sets"].items():

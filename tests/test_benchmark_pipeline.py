@@ -853,10 +853,9 @@ def test_reward_terms_split_the_runs_halo_reward(tiny_run, load_script, tmp_path
     arrays' own, and a damaged offline set is one line naming it, exit 2 (the other refusals:
     test_experiments.py)."""
     from halo_jax.export import load_reward
-    from halo_jax.rl.rewards import RewardConfig
 
     mod = load_script("experiments/reward_terms.py")
-    cfg = RewardConfig(kind="halo")
+    cfg = get_preset("tiny").reward_config("halo")
     # Standing still, the goal 3 m ahead and 4 m to the left: d_goal 5 m, heading error atan2(4, 3).
     still = np.asarray(mod.goal_terms_fn(cfg)(None, np.zeros((1, 1, 2), np.float32), np.array([[3.0, 4.0]], np.float32),
                                               None, None, np.zeros((1, 2), np.float32)))
@@ -864,6 +863,7 @@ def test_reward_terms_split_the_runs_halo_reward(tiny_run, load_script, tmp_path
 
     out, _, _ = tiny_run
     ctx = mod.load_run(out)
+    assert ctx["reward_config"] == cfg and cfg.halo_weight == pytest.approx(0.2)  # the paper's, as the run's
     assert sorted(ctx["sets"]) == list(get_preset("tiny").seed_list) and set(ctx["others"]) == {"her", "oracle"}
     got = mod.reward_terms(ctx, frames=8)
     assert got["frames_in_the_grid_check"] == 8

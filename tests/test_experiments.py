@@ -43,6 +43,8 @@ def test_preset_variant_bad_input_is_one_line_exit_2(tmp_path, bad_input):
                          (["--final-goal-share", "1.5", "--out", tmp_path / "o"], "final_goal_share"),
                          (["--final-goal-share", "nan", "--out", tmp_path / "o"], "final_goal_share"),
                          (["--goal-clip", "nan", "--out", tmp_path / "o"], "goal_clip_m"),
+                         (["--halo-weight", "-1", "--out", tmp_path / "o"], "halo_weight"),
+                         (["--halo-weight", "nan", "--out", tmp_path / "o"], "halo_weight"),
                          (["--reward-schedule", "5", "1", "--out", tmp_path / "o"], "--reward-schedule"),
                          (["--reward-schedule", "5", "-1", "4", "--out", tmp_path / "o"], "--reward-schedule"),
                          (["--reward-schedule", "5", "5", "4", "--out", tmp_path / "o"], "--reward-schedule"),
@@ -87,6 +89,13 @@ def test_preset_variant_changes_only_what_it_names(load_script):
     assert dataclasses.replace(p, transitions=base.transitions) == base and base.transitions.final_goal_share == 0.0
     p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--pooling", "mean_grid"]))
     assert changes == {"networks.pooling": "mean_grid"} and p.networks.pooling == "mean_grid"
+    # lambda_halo of the relabelling: in the run's config (the paper's 1/5 is left out of it).
+    p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--halo-weight", "1", "--grid-augmentation"]))
+    assert changes == {"halo_weight": 1.0, "transitions.grid_augmentation": True}
+    assert p.reward_config("halo").halo_weight == 1.0 and base.reward_config("her").halo_weight == pytest.approx(0.2)
+    assert p.to_dict()["halo_weight"] == 1.0 and "halo_weight" not in base.to_dict()
+    assert p.transitions.grid_augmentation and not base.transitions.grid_augmentation
+    assert dataclasses.replace(p, halo_weight=base.halo_weight, transitions=base.transitions) == base
     # GeomNet: its 13 features per patch for the reward model and the critics' trunk alike.
     p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--encoder", "geomnet"]))
     assert changes == {"encoder": "geomnet"} and p.encoder == "geomnet"

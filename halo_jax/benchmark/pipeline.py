@@ -606,7 +606,6 @@ def stage_relabel(ctx: BenchmarkContext) -> dict:
     from halo_jax.data.episode import read_episode
     from halo_jax.data.features import read_features
     from halo_jax.export import load_reward
-    from halo_jax.rl.rewards import RewardConfig
     from halo_jax.rl.transitions import build_offline_data
 
     p = ctx.preset
@@ -633,7 +632,7 @@ def stage_relabel(ctx: BenchmarkContext) -> dict:
                     score, meta = (lambda f, a: jnp.zeros(a.shape[:2], jnp.float32)), {"reward_bundle": None}
                 else:
                     score, meta = None, {"reward_bundle": None}
-                rcfg = RewardConfig(kind="her" if kind == "her" else "halo")
+                rcfg = p.reward_config("her" if kind == "her" else "halo")
                 data = build_offline_data(episodes, feats[source.features], p.transitions, rcfg, score=score,
                                           meta=meta)
                 if kind == "oracle":

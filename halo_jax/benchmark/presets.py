@@ -37,6 +37,7 @@ from halo_jax.nn.reward_model import RewardModelConfig
 from halo_jax.planning.dwa import DWAConfig
 from halo_jax.reward.dataset import DatasetConfig
 from halo_jax.reward.train import RewardTrainConfig
+from halo_jax.rl.rewards import RewardConfig
 from halo_jax.rl.transitions import TransitionConfig
 from halo_jax.rl.train import PolicyTrainConfig
 from halo_jax.robots import RobotConfig
@@ -207,6 +208,10 @@ class RewardRestart:
             raise InputError("reward_restart: epochs and patience_epochs must be >= 1")
 
 
+# lambda_halo of the relabelled rewards (paper: 1/5, appendix, Goal Conditioning).
+PAPER_HALO_WEIGHT = RewardConfig().halo_weight
+
+
 @dataclasses.dataclass(frozen=True)
 class BenchmarkPreset:
     """Every setting of one benchmark run.
@@ -241,6 +246,9 @@ class BenchmarkPreset:
       geomnet: GeomNet's sizes and training with `encoder = 'geomnet'` (None: `GeomNetConfig`'s
         defaults at `image_px`); left out of `to_dict` when None, so the manifests of runs
         written before the field still match.
+      halo_weight: lambda_halo of the offline policies' relabelled rewards, HALO's and the oracle
+        rung's (paper: 1/5; HALO + DWA's is `dwa.lambda_halo`); left out of `to_dict` at the
+        paper's value, so the manifests of runs written before the field still match.
     """
 
     name: str
@@ -266,9 +274,13 @@ class BenchmarkPreset:
     reward_restart: RewardRestart | None = None
     vanp: str = "demo"
     geomnet: GeomNetConfig | None = None
+    halo_weight: float = PAPER_HALO_WEIGHT
 
     def __post_init__(self):
         from halo_jax.vanp.presets import VANP_PRESET_NAMES
+
+        if not (math.isfinite(self.halo_weight) and self.halo_weight >= 0):
+            raise InputError(f"halo_weight: expected a finite weight >= 0, got {self.halo_weight}")
 
         object.__setattr__(self, "ladder", tuple(self.ladder))
         if self.vanp not in VANP_PRESET_NAMES:
@@ -341,7 +353,13 @@ class BenchmarkPreset:
         d = dataclasses.asdict(self)
         if self.geomnet is None:
             del d["geomnet"]
+        if self.halo_weight == PAPER_HALO_WEIGHT:
+            del d["halo_weight"]
         return d
+
+    def reward_config(self, kind: str) -> RewardConfig:
+        """The `RewardConfig` the relabel stage uses for `kind` ('halo' or 'her'), at `halo_weight`."""
+        return RewardConfig(kind=kind, halo_weight=self.halo_weight)
 
 
 def _model(image_px: int, encoder: str, *, feature_dim: int = 384, **kw) -> RewardModelConfig:

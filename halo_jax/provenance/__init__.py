@@ -73,6 +73,7 @@ CLASS_LABELS: dict[str, Label] = {
     "BenchmarkPreset.feature_batch": _ours("encoder batch size, a memory / speed choice"),
     "BenchmarkPreset.heatmap_frames": _ours("frames in the report's heat-map figure"),
     "BenchmarkPreset.vanp": _ours("the VANP baseline's sizes, scaled from VANP's own (docs/vanp.md)"),
+    "BenchmarkPreset.halo_weight": _paper("lambda_halo = 1/5, appendix, Goal Conditioning with HALO"),
     "BenchmarkPreset.geomnet": _ours("GeomNet's training, read only with the 'geomnet' encoder (docs/encoder.md)"),
     # --- simulated drives (the paper records SCAND; the simulator is ours)
     "DriveConfig.families": _ours("the simulator's four training families; evaluation worlds stay unseen"),
