@@ -17,6 +17,7 @@
 `--grid-side 2` sets how many cells per side that grid keeps (`NetworkConfig.grid_side`);
 `--halo-weight 1` sets lambda_halo of the offline policies' HALO and oracle rewards (`BenchmarkPreset.halo_weight`,
 paper: 1/5; HALO + DWA keeps its own);
+`--iql-beta 10` sets every IQL run's inverse temperature (`PolicyTrainConfig.beta`; CORL: 3);
 `--grid-augmentation` stores every frame's grid actions with their rewards for the critics
 (`TransitionConfig.grid_augmentation`);
 `--reward-schedule 12 2 10` trains the reward models 12 epochs: a 2-epoch warm-up, then a 10-epoch
@@ -102,6 +103,9 @@ def _variant(p, a):
     if a.grid_side is not None:
         p = dataclasses.replace(p, networks=dataclasses.replace(p.networks, grid_side=a.grid_side))
         changes["networks.grid_side"] = a.grid_side
+    if a.iql_beta is not None:  # every IQL run: HALO's, HER's and the ladder's
+        p = dataclasses.replace(p, iql=dataclasses.replace(p.iql, beta=a.iql_beta))
+        changes["iql.beta"] = a.iql_beta
     if a.halo_weight is not None:
         p = dataclasses.replace(p, halo_weight=a.halo_weight)
         changes["halo_weight"] = a.halo_weight
@@ -143,6 +147,8 @@ def _parser() -> OneLineParser:
                     help="NetworkConfig.pooling: how the policy, V and pooled-Q networks read the patches")
     ap.add_argument("--grid-side", type=count, default=None, metavar="N",
                     help="NetworkConfig.grid_side: cells per side of the grid with --pooling grid or mean_grid")
+    ap.add_argument("--iql-beta", type=float, default=None, metavar="B",
+                    help="the IQL runs' inverse temperature (PolicyTrainConfig.beta; CORL: 3)")
     ap.add_argument("--halo-weight", type=float, default=None, metavar="W",
                     help="BenchmarkPreset.halo_weight: lambda_halo of the offline policies' HALO and oracle "
                     "rewards (paper: 1/5)")

@@ -44,6 +44,8 @@ def test_preset_variant_bad_input_is_one_line_exit_2(tmp_path, bad_input):
                          (["--final-goal-share", "nan", "--out", tmp_path / "o"], "final_goal_share"),
                          (["--goal-clip", "nan", "--out", tmp_path / "o"], "goal_clip_m"),
                          (["--halo-weight", "-1", "--out", tmp_path / "o"], "halo_weight"),
+                         (["--iql-beta", "0", "--out", tmp_path / "o"], "--beta"),
+                         (["--iql-beta", "inf", "--out", tmp_path / "o"], "--beta"),
                          (["--halo-weight", "nan", "--out", tmp_path / "o"], "halo_weight"),
                          (["--reward-schedule", "5", "1", "--out", tmp_path / "o"], "--reward-schedule"),
                          (["--reward-schedule", "5", "-1", "4", "--out", tmp_path / "o"], "--reward-schedule"),
@@ -96,6 +98,14 @@ def test_preset_variant_changes_only_what_it_names(load_script):
     assert p.to_dict()["halo_weight"] == 1.0 and "halo_weight" not in base.to_dict()
     assert p.transitions.grid_augmentation and not base.transitions.grid_augmentation
     assert dataclasses.replace(p, halo_weight=base.halo_weight, transitions=base.transitions) == base
+    # IQL's beta: every IQL run's, into the traced hyperparameters; CORL's 3 is left out of the config.
+    from halo_jax.rl.train import default_policy_hparams
+
+    p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--iql-beta", "10"]))
+    assert changes == {"iql.beta": 10.0} and dataclasses.replace(p, iql=base.iql) == base
+    assert float(default_policy_hparams(p.policy_config("iql"))["beta"]) == 10.0
+    assert float(default_policy_hparams(base.policy_config("iql"))["beta"]) == 3.0
+    assert p.to_dict()["iql"]["beta"] == 10.0 and "beta" not in base.to_dict()["iql"]
     # GeomNet: its 13 features per patch for the reward model and the critics' trunk alike.
     p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--encoder", "geomnet"]))
     assert changes == {"encoder": "geomnet"} and p.encoder == "geomnet"

@@ -210,6 +210,8 @@ class RewardRestart:
 
 # lambda_halo of the relabelled rewards (paper: 1/5, appendix, Goal Conditioning).
 PAPER_HALO_WEIGHT = RewardConfig().halo_weight
+# IQL's beta (CORL's 3), left out of the configs at that value as lambda_halo is.
+IQL_BETA = PolicyTrainConfig().beta
 
 
 @dataclasses.dataclass(frozen=True)
@@ -248,7 +250,8 @@ class BenchmarkPreset:
         written before the field still match.
       halo_weight: lambda_halo of the offline policies' relabelled rewards, HALO's and the oracle
         rung's (paper: 1/5; HALO + DWA's is `dwa.lambda_halo`); left out of `to_dict` at the
-        paper's value, so the manifests of runs written before the field still match.
+        paper's value, so the manifests of runs written before the field still match (so is
+        the loops' IQL `beta` at CORL's 3).
     """
 
     name: str
@@ -355,6 +358,9 @@ class BenchmarkPreset:
             del d["geomnet"]
         if self.halo_weight == PAPER_HALO_WEIGHT:
             del d["halo_weight"]
+        for loop in ("iql", "td3bc", "bc"):  # IQL's beta, in the configs of runs that set another
+            if d[loop] is not None and d[loop]["beta"] == IQL_BETA:
+                del d[loop]["beta"]
         return d
 
     def reward_config(self, kind: str) -> RewardConfig:

@@ -69,6 +69,9 @@ class PolicyTrainConfig:
         `TD3BCConfig.alpha` (CORL: 2.5, the default and the paper preset's; the demo and
         standard presets: 0.1, ours; IQL and BC do not read it). On our small returns 2.5 lets
         the actor leave the recorded actions (docs/benchmark.md, "Why TD3-BC did not drive").
+      beta: IQL's inverse temperature of the advantage weights exp(beta A), passed to
+        `IQLConfig.beta` (CORL and the IQL paper's locomotion value: 3; TD3-BC and BC do not
+        read it).
     """
 
     algo: str = "iql"
@@ -83,6 +86,7 @@ class PolicyTrainConfig:
     micro_batch: int | None = None
     actor_schedule: str = "cosine"
     alpha: float = TD3BCConfig.alpha
+    beta: float = IQLConfig.beta
 
     def __post_init__(self):
         object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
@@ -103,6 +107,8 @@ class PolicyTrainConfig:
             raise InputError(f"--micro-batch: must be >= 0 (0 = the whole batch), got {self.micro_batch}")
         if not (math.isfinite(self.alpha) and self.alpha > 0):
             raise InputError(f"--alpha: must be a positive number, got {self.alpha}")
+        if not (math.isfinite(self.beta) and self.beta > 0):
+            raise InputError(f"--beta: must be a positive number, got {self.beta}")
         if self.actor_schedule not in ACTOR_SCHEDULES:
             raise InputError(f"--actor-schedule: expected one of {', '.join(ACTOR_SCHEDULES)}, "
                              f"got {self.actor_schedule!r}")
@@ -184,7 +190,8 @@ def _algo_config(config: PolicyTrainConfig, algo_config):
     if algo_config is not None:
         return algo_config
     if config.algo == "iql":
-        return IQLConfig(max_steps=config.steps, micro_batch=config.micro_batch, schedule=config.actor_schedule)
+        return IQLConfig(max_steps=config.steps, micro_batch=config.micro_batch, schedule=config.actor_schedule,
+                         beta=config.beta)
     if config.algo == "bc":
         return BCConfig(max_steps=config.steps)
     return TD3BCConfig(micro_batch=config.micro_batch, alpha=config.alpha)
