@@ -3,7 +3,8 @@
     python experiments/reward_terms.py --run results/standard [--frames 1024]
 
 The HALO reward that relabels the policies' transitions is r = -(w_goal d_goal + w_head theta_err)
-+ lambda_halo R_HALO(s, a) (`halo_jax.rl.rewards`, the paper's weights). For each seed's relabelled
++ lambda_halo R_HALO(s, a) (`halo_jax.rl.rewards`, the paper's weights; lambda_halo the run's own,
+1/5 unless a variant set `BenchmarkPreset.halo_weight`). For each seed's relabelled
 set (`offline/halo_seed<s>.npz`, its training part) this splits r into the goal terms and the
 learned term and prints (JSON):
 
