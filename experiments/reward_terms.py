@@ -100,6 +100,7 @@ def _rewards(t, bank, reward_fn, cfg, grid_actions=None) -> np.ndarray:
 def reward_terms(ctx: dict, frames: int = 1024) -> dict:
     """The split of every seed's HALO reward (see the module docstring)."""
     from halo_jax.export import load_reward, read_reward_bundle
+
     cfg = ctx["reward_config"]  # the relabel stage's
     goal_terms = goal_terms_fn(cfg)
     out = {"run": str(ctx["run"]), "halo_weight": cfg.halo_weight, "frames_in_the_grid_check": None, "seeds": {}}
