@@ -99,13 +99,14 @@ def _rewards(t, bank, reward_fn, cfg, grid_actions=None) -> np.ndarray:
 
 def reward_terms(ctx: dict, frames: int = 1024) -> dict:
     """The split of every seed's HALO reward (see the module docstring)."""
-    from halo_jax.export import load_reward, read_reward_bundle
+    from halo_jax.export import load_reward
 
     cfg = ctx["reward_config"]  # the relabel stage's
     goal_terms = goal_terms_fn(cfg)
     out = {"run": str(ctx["run"]), "halo_weight": cfg.halo_weight, "frames_in_the_grid_check": None, "seeds": {}}
     for s, t in ctx["sets"].items():
-        score = load_reward(ctx["bundles"][s]).score
+        scorer = load_reward(ctx["bundles"][s])  # its model's score and its candidate grid
+        score = scorer.score
 
         def learned_term(feats, actions, *_):
             return cfg.halo_weight * np.asarray(score(feats, actions), np.float32)
@@ -120,9 +121,8 @@ def reward_terms(ctx: dict, frames: int = 1024) -> dict:
                                         if _same_transitions(t, other) else None)
         # Within a frame: the candidate grid the reward model ranks, around the recorded action.
         idx = np.random.default_rng(0).choice(len(t), min(frames, len(t)), replace=False)
-        grid = read_reward_bundle(ctx["bundles"][s])["grid"]
         sub = t.select(idx)
-        cand = np.stack([np.asarray(grid.actions(a), np.float32) for a in sub.action])
+        cand = np.stack([np.asarray(scorer.grid.actions(a), np.float32) for a in sub.action])
         g = _rewards(sub, ctx["bank"], goal_terms, cfg, cand)
         h = _rewards(sub, ctx["bank"], learned_term, cfg, cand)
         row.update({"grid_std_goal_terms": float(g.std(1).mean()), "grid_std_learned_term": float(h.std(1).mean()),
