@@ -14,7 +14,7 @@ from halo_jax.rl.iql import IQLConfig, actor_loss, expectile_loss, init_iql, iql
 from halo_jax.rl.td3bc import TD3BCConfig, init_td3bc, td3bc_update, td3bc_update_k
 
 # No Transformer layer in the critics' trunk: these tests are about the losses and updates; the
-# layers are covered by test_rl_train.py and the tiny benchmark pipeline (1 layer each).
+# layers are covered by test_rl_train.py (1 layer).
 TINY = RewardModelConfig(num_patches=16, feature_dim=8, d_model=8, num_layers=0, num_heads=2, mlp_dim=16,
                          head_hidden=(16, 16), mask_hw=(8, 8))
 NETS = Networks(NetworkConfig(trunk=TINY, hidden=(32, 32)))
