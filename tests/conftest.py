@@ -120,6 +120,13 @@ class BadInputChecker:
         return lines[0]
 
 
+@pytest.fixture(scope="session")
+def path_digest():
+    """`path_digest(path)`: `tree_digest`, for a test that checks a path is left unchanged by a
+    command that succeeds (`bad_input` checks the refused ones)."""
+    return tree_digest
+
+
 @pytest.fixture
 def bad_input(capsys) -> BadInputChecker:
     """`bad_input.check(argv, inputs=..., outputs=..., match=...)`: see BadInputChecker."""
@@ -315,6 +322,85 @@ class TrainingData:
 def train_data() -> TrainingData:
     """Factories of synthetic episodes for the reward and policy tests (see TrainingData)."""
     return TrainingData()
+
+
+# --- drive-node fixtures: hand-made bundles for test_robot_core.py and test_robot_ros.py -----
+
+
+class DriveBundles:
+    """Bundles made by hand for the drive node's tests, on the tiny preset's encoder input
+    (`image` px: 4 x 4 patches of 14 px), for the Jackal. `policy(path)`: a policy bundle that
+    drives at 0.8 m/s and turns toward the goal whatever the image (`goal_seeking_params`);
+    `reward(path)`: a reward bundle of `model` with random N(0, 0.1^2) weights."""
+
+    image = 56
+
+    @property
+    def model(self):
+        from halo_jax.nn.reward_model import RewardModelConfig
+
+        return RewardModelConfig(num_patches=16, feature_dim=384, mask_hw=(8, 8), image_size=self.image,
+                                 encoder="patchproj", d_model=16, num_heads=2, num_layers=1, mlp_dim=32,
+                                 head_hidden=(16, 16), camera="jackal", transformer_dropout=0.0, head_dropout=0.0)
+
+    @staticmethod
+    def goal_seeking_params(net, v: float = 0.8, gain: float = 1.5):
+        """GaussianPolicy parameters, set by hand, that drive at `v` m/s and turn toward the goal:
+        omega = w_max * tanh(gain * sin(bearing)), whatever the image (features are ignored)."""
+        import math
+
+        import jax.numpy as jnp
+
+        from halo_jax.nn.policy import GaussianPolicy
+
+        d = net.trunk.feature_dim
+        shapes = jax.eval_shape(GaussianPolicy(net).init, jax.random.key(0), jnp.zeros((1, 16, d)), jnp.zeros((1, 2)))
+        params = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), shapes["params"])
+        h0, h1 = net.hidden
+        k0 = np.zeros((d + 3, h0), np.float32)
+        k0[d + 2, 0], k0[d + 2, 1] = 1.0, -1.0         # relu(sin b), relu(-sin b)
+        k1 = np.zeros((h0, h1), np.float32)
+        k1[0, 0], k1[1, 1] = 1.0, 1.0
+        km = np.zeros((h1, 2), np.float32)
+        km[0, 1], km[1, 1] = gain, -gain                # omega ~ tanh(gain sin b)
+        lo, hi = net.action_scale.low[0], net.action_scale.high[0]
+        bm = np.array([math.atanh(2 * (v - lo) / (hi - lo) - 1), 0.0], np.float32)
+        params = dict(params)
+        params["hidden_0"] = {"kernel": k0, "bias": np.zeros(h0, np.float32)}
+        params["hidden_1"] = {"kernel": k1, "bias": np.zeros(h1, np.float32)}
+        params["mean"] = {"kernel": km, "bias": bm}
+        return params
+
+    def policy(self, path):
+        from halo_jax.export import export_policy
+        from halo_jax.nn.policy import ActionScale, NetworkConfig
+        from halo_jax.robots import RobotConfig
+
+        scale = ActionScale.from_robot(RobotConfig.jackal())
+        net = NetworkConfig(trunk=self.model, hidden=(16, 16), action_scale=scale)
+        return export_policy(path, {"params": self.goal_seeking_params(net)}, net, meta={"algo": "hand-made"})
+
+    def reward(self, path):
+        import jax.numpy as jnp
+
+        from halo_jax.export import export_reward
+        from halo_jax.nn.reward_model import RewardModel, model_camera
+
+        model = self.model
+        f = jnp.zeros((1, model.num_patches, model.feature_dim), jnp.float16)
+        a = jnp.zeros((1, 25, 2))
+        # Random leaves of the model's tree (shapes traced, never compiled: initialising the mask
+        # CNN costs 20-50 s on a loaded 2-core CPU, jitted or not).
+        shapes = jax.eval_shape(RewardModel(model).init, jax.random.key(3), f, a)["params"]
+        rng = np.random.default_rng(3)
+        params = jax.tree.map(lambda x: (0.1 * rng.standard_normal(x.shape)).astype(x.dtype), shapes)
+        return export_reward(path, params, model, camera=model_camera(model))
+
+
+@pytest.fixture(scope="session")
+def drive_bundles() -> DriveBundles:
+    """Hand-made policy and reward bundles for the drive node's tests (see DriveBundles)."""
+    return DriveBundles()
 
 
 def load_repo_script(relpath: str):

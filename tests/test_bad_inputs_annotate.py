@@ -165,9 +165,8 @@ def test_second_server_on_an_episode_is_refused(bad_input, ep):
                               r"http://127\.0\.0\.1:8765/\)")
 
 
-def test_export_leaves_the_episode_untouched(tmp_path, ep, capsys):
+def test_export_leaves_the_episode_untouched(tmp_path, ep, capsys, path_digest):
     """--export only reads: no answers.lock (nor anything else) appears in the input episode."""
-    from conftest import tree_digest
     from halo_jax.cli import main
 
     a = Answers.empty(T)
@@ -175,9 +174,9 @@ def test_export_leaves_the_episode_untouched(tmp_path, ep, capsys):
     a.answers[1] = [True, False, True, False, False]
     write_answers(ep, a)
     (ep / LOCK_FILE).unlink()  # left by that write; the export must not bring it back
-    before = tree_digest(ep)
+    before = path_digest(ep)
     assert main(["annotate", str(ep), "--export", str(tmp_path / "out.csv")]) == 0
-    assert tree_digest(ep) == before and not (ep / LOCK_FILE).exists()
+    assert path_digest(ep) == before and not (ep / LOCK_FILE).exists()
     assert (tmp_path / "out.csv").read_text().splitlines()[1] == "1,1,0,1,0,0,,"
 
 

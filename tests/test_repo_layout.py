@@ -1,6 +1,7 @@
 """The repository's house rules that a refactor could silently break: the docs stand alone (no
 reference to files, issues or code outside the repository), the package root holds only the core
-and subpackages, and no two public classes or functions share a name across modules."""
+and subpackages, no two public classes or functions share a name across modules, and no test
+module imports another."""
 
 from __future__ import annotations
 
@@ -112,3 +113,29 @@ def test_no_two_public_classes_or_functions_share_a_name():
             where[name].append(mod.__name__)
     shared = {n: ms for n, ms in where.items() if len(ms) > 1}
     assert not shared, shared
+
+
+def _test_module_imports(source: str, test_modules: set[str]) -> list[str]:
+    """The test modules (and conftest) that `source` imports, at any depth of its code (a script
+    in a string, run by a subprocess, is not code here)."""
+    import ast
+
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+            [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+        found += [n for n in names if n.split(".")[0] in test_modules | {"conftest"}]
+    return found
+
+
+def test_test_modules_never_import_each_other():
+    """What test modules share lives in conftest.py's fixtures (tests/README.md); a module that
+    imported another would run its module fixtures' imports and could not be collected alone."""
+    tests = ROOT / "tests"
+    modules = {p.stem for p in tests.rglob("test_*.py")}
+    # The check itself, on a known case: a function-level import is caught, a script string is not.
+    src = "def f():\n    from test_a import X\nS = 'from test_b import Y'\nimport numpy\nimport conftest\n"
+    assert sorted(_test_module_imports(src, {"test_a", "test_b"})) == ["conftest", "test_a"]
+    found = {str(p.relative_to(ROOT)): got for p in sorted(tests.rglob("*.py"))
+             if (got := _test_module_imports(p.read_text(), modules))}
+    assert not found, found

@@ -4,65 +4,16 @@ bundle / encoder / camera checks, the topic-map presets, and the commands' bad-i
 
 import math
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from halo_jax.export import export_policy, export_reward
-from halo_jax.nn.policy import ActionScale, GaussianPolicy, NetworkConfig
-from halo_jax.nn.reward_model import RewardModel, RewardModelConfig, model_camera
 from halo_jax.robot.core import DriveCore, NodeConfig
-from halo_jax.robots import RobotConfig
-
-IMAGE = 56  # 4 x 4 patches of 14 px: the tiny benchmark preset's encoder input
-TINY = RewardModelConfig(num_patches=16, feature_dim=384, mask_hw=(8, 8), image_size=IMAGE, encoder="patchproj",
-                         d_model=16, num_heads=2, num_layers=1, mlp_dim=32, head_hidden=(16, 16), camera="jackal",
-                         transformer_dropout=0.0, head_dropout=0.0)
-
-
-def goal_seeking_params(net: NetworkConfig, v: float = 0.8, gain: float = 1.5):
-    """GaussianPolicy parameters, set by hand, that drive at `v` m/s and turn toward the goal:
-    omega = w_max * tanh(gain * sin(bearing)), whatever the image (features are ignored)."""
-    d = net.trunk.feature_dim
-    shapes = jax.eval_shape(GaussianPolicy(net).init, jax.random.key(0), jnp.zeros((1, 16, d)), jnp.zeros((1, 2)))
-    params = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), shapes["params"])
-    h0, h1 = net.hidden
-    k0 = np.zeros((d + 3, h0), np.float32)
-    k0[d + 2, 0], k0[d + 2, 1] = 1.0, -1.0         # relu(sin b), relu(-sin b)
-    k1 = np.zeros((h0, h1), np.float32)
-    k1[0, 0], k1[1, 1] = 1.0, 1.0
-    km = np.zeros((h1, 2), np.float32)
-    km[0, 1], km[1, 1] = gain, -gain                # omega ~ tanh(gain sin b)
-    lo, hi = net.action_scale.low[0], net.action_scale.high[0]
-    bm = np.array([math.atanh(2 * (v - lo) / (hi - lo) - 1), 0.0], np.float32)
-    params = dict(params)
-    params["hidden_0"] = {"kernel": k0, "bias": np.zeros(h0, np.float32)}
-    params["hidden_1"] = {"kernel": k1, "bias": np.zeros(h1, np.float32)}
-    params["mean"] = {"kernel": km, "bias": bm}
-    return params
-
-
-def make_policy_bundle(path, trunk=TINY, robot=RobotConfig.jackal()):
-    net = NetworkConfig(trunk=trunk, hidden=(16, 16), action_scale=ActionScale.from_robot(robot))
-    return export_policy(path, {"params": goal_seeking_params(net)}, net, meta={"algo": "hand-made"})
-
-
-def make_reward_bundle(path, model=TINY):
-    f = jnp.zeros((1, model.num_patches, model.feature_dim), jnp.float16)
-    a = jnp.zeros((1, 25, 2))
-    # Random N(0, 0.1^2) leaves of the model's tree (shapes traced, never compiled: initialising
-    # the mask CNN costs 20-50 s on a loaded 2-core CPU, jitted or not).
-    shapes = jax.eval_shape(RewardModel(model).init, jax.random.key(3), f, a)["params"]
-    rng = np.random.default_rng(3)
-    params = jax.tree.map(lambda x: (0.1 * rng.standard_normal(x.shape)).astype(x.dtype), shapes)
-    return export_reward(path, params, model, camera=model_camera(model))
 
 
 @pytest.fixture(scope="module")
-def bundles(tmp_path_factory):
+def bundles(tmp_path_factory, drive_bundles):
     d = tmp_path_factory.mktemp("bundles")
-    return make_policy_bundle(d / "p.msgpack"), make_reward_bundle(d / "r.msgpack")
+    return drive_bundles.policy(d / "p.msgpack"), drive_bundles.reward(d / "r.msgpack")
 
 
 class FakeController:
@@ -116,12 +67,12 @@ def test_core_scan_timeout_when_the_planner_reads_the_scan():
     assert core.tick(0.5).reason == "stale odometry"  # the clock jumped back: future stamps are not fresh
 
 
-def test_controller_policy_command_matches_the_hand_made_policy(bundles):
+def test_controller_policy_command_matches_the_hand_made_policy(bundles, drive_bundles):
     from halo_jax.robot.controller import build_controller
     from halo_jax.robot.presets import node_preset
 
     ctl = build_controller(preset=node_preset("jackal"), bundle=str(bundles[0]))
-    assert ctl.method == "policy" and ctl.image_size == IMAGE and ctl.encoder_name == "patchproj"
+    assert ctl.method == "policy" and ctl.image_size == drive_bundles.image and ctl.encoder_name == "patchproj"
     frame = np.random.default_rng(0).integers(0, 256, (64, 113, 3), dtype=np.uint8)
     for goal_xy in [(3.0, 0.0), (2.0, 2.0), (1.0, -3.0)]:
         cmd, times = ctl.tick(frame, None, (0.0, 0.0), goal_xy)

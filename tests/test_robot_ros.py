@@ -27,8 +27,6 @@ from halo_jax.robot.rosenv import ros_missing
 
 pytestmark = pytest.mark.skipif(ros_missing() is not None, reason=str(ros_missing()))
 
-from test_robot_core import IMAGE, make_policy_bundle, make_reward_bundle  # noqa: E402
-
 ARRIVAL_TOL_S = 0.6   # |t_ros - t_in_process|: sim step 0.05 s vs 0.2 s, up to one control tick of delay
 FRECHET_TOL_M = 0.25  # discrete Frechet distance between the two paths
 EPOCH_S = 1_630_000_000.0
@@ -80,8 +78,9 @@ def ros_env(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def easy(tmp_path_factory):
-    """An obstacle-free world (the plaza's ground, nothing standing) with the goal 4 m away, and bundles."""
+def easy(tmp_path_factory, drive_bundles):
+    """An obstacle-free world (the plaza's ground, nothing standing) with the goal 4 m away, the
+    hand-made bundles (conftest's `drive_bundles`) and their encoder input size."""
     from halo_jax.sim.families import make_world
     from halo_jax.sim.world import save_world
 
@@ -91,20 +90,21 @@ def easy(tmp_path_factory):
                   ped_valid=jnp.zeros_like(w.ped_valid), ped_pos=jnp.full_like(w.ped_pos, 1e4),
                   start=jnp.array([8.0, 12.0, 0.3], jnp.float32), goal=jnp.array([12.0, 12.0], jnp.float32))
     save_world(d / "world.npz", w)
-    return {"dir": d, "world": w, "policy": make_policy_bundle(d / "p.msgpack"),
-            "reward": make_reward_bundle(d / "r.msgpack")}
+    return {"dir": d, "world": w, "policy": drive_bundles.policy(d / "p.msgpack"),
+            "reward": drive_bundles.reward(d / "r.msgpack"), "image": drive_bundles.image}
 
 
-def _closed_loop(env, tmp, world_file, drive_args, sim_args=(), record_topics=None, max_time=12.0):
-    """Run sim-ros and drive (and `rosbag record`) together until the simulator ends."""
+def _closed_loop(env, tmp, easy, drive_args, sim_args=(), record_topics=None, max_time=12.0):
+    """Run sim-ros and drive (and `rosbag record`) together in `easy`'s world until the simulator ends."""
     result = tmp / "sim.json"
     procs = {}
     logs = {name: open(tmp / f"{name}.log", "w") for name in ("sim", "drive", "rosbag")}
     try:
         procs["sim"] = subprocess.Popen(
-            [*CLI, "sim-ros", "--world", str(world_file), "--publish-goal", "--wait-for-driver", "--stop-on-done",
-             "--max-time", str(max_time), "--image-height", str(round(IMAGE * 256 / 224)), "--result", str(result),
-             *sim_args], env=env, stdout=logs["sim"], stderr=subprocess.STDOUT, start_new_session=True)
+            [*CLI, "sim-ros", "--world", str(easy["dir"] / "world.npz"), "--publish-goal", "--wait-for-driver",
+             "--stop-on-done", "--max-time", str(max_time), "--image-height", str(round(easy["image"] * 256 / 224)),
+             "--result", str(result), *sim_args],
+            env=env, stdout=logs["sim"], stderr=subprocess.STDOUT, start_new_session=True)
         procs["drive"] = subprocess.Popen([*CLI, "drive", *drive_args], env=env, stdout=logs["drive"],
                                           stderr=subprocess.STDOUT, start_new_session=True)
         if record_topics:
@@ -125,8 +125,9 @@ def _closed_loop(env, tmp, world_file, drive_args, sim_args=(), record_topics=No
     return json.loads(result.read_text()), summary
 
 
-def _in_process(world, method, *, act=None, score=None):
-    """The same drive in the in-process closed loop (as the benchmark's evaluation runs it)."""
+def _in_process(easy, method, *, act=None, score=None):
+    """The same drive in `easy`'s world in the in-process closed loop (as the benchmark's evaluation
+    runs it)."""
     from halo_jax.benchmark.evaluate import make_policy
     from halo_jax.geometry import CameraConfig
     from halo_jax.nn.encoders import PatchProjConfig, PatchProjEncoder
@@ -134,12 +135,12 @@ def _in_process(world, method, *, act=None, score=None):
     from halo_jax.sim.loop import SimConfig, run_trials
     from halo_jax.sim.world import stack_worlds
 
-    robot = RobotConfig.jackal()
-    enc = PatchProjEncoder(PatchProjConfig(image_size=IMAGE))
+    robot, image = RobotConfig.jackal(), easy["image"]
+    enc = PatchProjEncoder(PatchProjConfig(image_size=image))
     policy, _ = make_policy(method, robot=robot, encoder=enc, act=act, score=score)
-    cfg = SimConfig(robot=robot, camera=CameraConfig.scand_jackal().encoder_view(IMAGE, round(IMAGE * 256 / 224)),
+    cfg = SimConfig(robot=robot, camera=CameraConfig.scand_jackal().encoder_view(image, round(image * 256 / 224)),
                     dt=0.2, max_steps=40, goal_radius_m=0.5)
-    final, trace, _ = run_trials(policy, stack_worlds([world]), jnp.zeros(1), jax.random.key(0), cfg)
+    final, trace, _ = run_trials(policy, stack_worlds([easy["world"]]), jnp.zeros(1), jax.random.key(0), cfg)
     steps = int(final.step[0])
     path = np.concatenate([np.asarray(trace.pose[0, :steps, :2]), np.asarray(final.robot.pose[:, :2])])
     return bool(final.reached[0]), steps * cfg.dt, path
@@ -169,10 +170,9 @@ def test_policy_bundle_reaches_the_goal_and_bags_extract(ros_env, easy, tmp_path
     from halo_jax.export import load_policy
 
     drive_bag = tmp_path / "drive.bag"
-    ros, summary = _closed_loop(ros_env, tmp_path, easy["dir"] / "world.npz",
-                                ["--bundle", str(easy["policy"]), "--record", str(drive_bag)],
+    ros, summary = _closed_loop(ros_env, tmp_path, easy, ["--bundle", str(easy["policy"]), "--record", str(drive_bag)],
                                 record_topics=[JACKAL.image, JACKAL.odom, JACKAL.scan, "/cmd_vel"])
-    _compare(ros, _in_process(easy["world"], "policy", act=load_policy(easy["policy"]).mean_fn))
+    _compare(ros, _in_process(easy, "policy", act=load_policy(easy["policy"]).mean_fn))
     assert summary["reasons"]["drive"] >= 10 and summary["record"] == str(drive_bag)
     assert summary["total_ms"]["p50"] > 0
     # Both bags go through extract; the frames' poses are the simulator's at their stamps.
@@ -191,15 +191,14 @@ def test_policy_bundle_reaches_the_goal_and_bags_extract(ros_env, easy, tmp_path
 def test_halo_dwa_reaches_the_goal(ros_env, easy, tmp_path):
     from halo_jax.export import load_reward
 
-    ros, summary = _closed_loop(ros_env, tmp_path, easy["dir"] / "world.npz",
-                                ["--reward", str(easy["reward"]), "--dwa"])
-    _compare(ros, _in_process(easy["world"], "halo_dwa", score=load_reward(easy["reward"]).score))
+    ros, summary = _closed_loop(ros_env, tmp_path, easy, ["--reward", str(easy["reward"]), "--dwa"])
+    _compare(ros, _in_process(easy, "halo_dwa", score=load_reward(easy["reward"]).score))
     assert summary["reasons"]["drive"] >= 10
 
 
 def test_stale_camera_stops_the_robot(ros_env, easy, tmp_path):
     drop = 1.5
-    ros, summary = _closed_loop(ros_env, tmp_path, easy["dir"] / "world.npz", ["--bundle", str(easy["policy"])],
+    ros, summary = _closed_loop(ros_env, tmp_path, easy, ["--bundle", str(easy["policy"])],
                                 sim_args=["--drop-camera-after", str(drop)], max_time=4.0)
     assert not ros["reached"]
     t = np.asarray(ros["times"])
