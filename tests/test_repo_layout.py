@@ -129,8 +129,8 @@ def _test_module_imports(source: str, test_modules: set[str]) -> list[str]:
 
 
 def test_test_modules_never_import_each_other():
-    """What test modules share lives in conftest.py's fixtures (tests/README.md); a module that
-    imported another would run its module fixtures' imports and could not be collected alone."""
+    """What test modules share lives in conftest.py's fixtures (tests/README.md): a module that
+    imported another would run that module's top level too, and break when it is renamed."""
     tests = ROOT / "tests"
     modules = {p.stem for p in tests.rglob("test_*.py")}
     # The check itself, on a known case: a function-level import is caught, a script string is not.

@@ -404,9 +404,9 @@ def _tiny() -> BenchmarkPreset:
                                  warmup_epochs=1, t0_epochs=2, patience_epochs=2, eval_batch_size=64,
                                  checkpoint_every=10_000, plot_every=2, learning_rate=1e-3),
         transitions=TransitionConfig(robot="jackal", hold_frames=(5, 20), seed=0),
-        # Pooled critics, as in demo and standard (the paper preset's trunk critics are trained in
-        # tests/test_rl_train.py); with trunk critics the tiny run's policy stages took 34 s of the
-        # suite's time on 2 cores, 13 s pooled, nearly all of it compiling (ours).
+        # Pooled critics, as in demo and standard (ours; the paper preset's trunk critics are
+        # trained in tests/test_rl_train.py): the policy stages then compile in well under half the
+        # time (tests/README.md has the figures).
         networks=NetworkConfig(trunk=trunk, hidden=(32, 32), action_scale=_jackal_scale(), critic="pooled"),
         iql=PolicyTrainConfig(algo="iql", steps=20, batch_size=32, updates_per_call=10, eval_every=20,
                                  checkpoint_every=20),
