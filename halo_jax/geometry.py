@@ -21,6 +21,7 @@ import numpy as np
 
 __all__ = [
     "CameraConfig",
+    "encoder_resize",
     "ground_homography",
     "rollout_unicycle",
     "rollout_from_pose",
@@ -124,10 +125,17 @@ class CameraConfig:
         top, left = int(round((h - size) / 2.0)), int(round((w - size) / 2.0))
         return dataclasses.replace(scaled, cx=scaled.cx - left, cy=scaled.cy - top, width=size, height=size)
 
-    def encoder_view(self, size: int = 224, resize: int = 256) -> "CameraConfig":
+    def encoder_view(self, size: int = 224, resize: int | None = None) -> "CameraConfig":
         """The camera of the encoder's input: DINOv2's eval transform (resize 256, centre crop 224)
-        applied to this camera's image. Features, masks and simulator renders all use this view."""
-        return self.center_cropped(size, resize)
+        applied to this camera's image. Features, masks and simulator renders all use this view.
+        `resize` defaults to `encoder_resize(size)`, the same ratio for a smaller crop."""
+        return self.center_cropped(size, encoder_resize(size) if resize is None else resize)
+
+
+def encoder_resize(size: int) -> int:
+    """The short side before DINOv2's centre crop of `size` px: 256 for 224, the same ratio otherwise
+    (128 for 112, 64 for 56)."""
+    return int(round(size * 256 / 224))
 
 
 def _ground_to_camera(camera: CameraConfig) -> np.ndarray:

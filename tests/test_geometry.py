@@ -12,6 +12,7 @@ import pytest
 from halo_jax.geometry import (
     CameraConfig,
     cell_ground_points,
+    encoder_resize,
     ground_homography,
     project_ground,
     project_trajectories,
@@ -207,6 +208,15 @@ def test_masks_jit_no_retrace():
     rng = np.random.default_rng(2)
     for _ in range(3):
         f(jnp.asarray(rng.uniform(0, 1, (8, 25, 2)), jnp.float32)).block_until_ready()
+
+
+def test_encoder_resize_keeps_dinov2s_ratio_and_is_encoder_views_default():
+    # 256 / 224 by hand: 224 -> 256, 112 -> 128, 56 -> 64, 98 -> 112; 70 -> 80, 100 -> 114.29 -> 114.
+    assert [encoder_resize(s) for s in (224, 112, 56, 98, 70, 100)] == [256, 128, 64, 112, 80, 114]
+    for size in (224, 112, 56, 100):
+        assert JACKAL.encoder_view(size) == JACKAL.center_cropped(size, encoder_resize(size))
+    assert JACKAL.encoder_view(56, 80) == JACKAL.center_cropped(56, 80)
+    assert JACKAL.encoder_view(56) != JACKAL.encoder_view(56, 80)
 
 
 def test_encoder_view_matches_crop_of_resized_image():

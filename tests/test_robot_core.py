@@ -187,10 +187,11 @@ def test_sim_ros_refuses_bad_worlds(tmp_path, bad_input):
 def test_crop_resized_is_the_feature_stage_transform(hw, size):
     """The node's box resample against the feature stage's full resize + crop (eval_transform)."""
     from halo_jax.data.features import EvalTransform, eval_transform
-    from halo_jax.robot.controller import crop_resized, resize_for
+    from halo_jax.geometry import encoder_resize
+    from halo_jax.robot.controller import crop_resized
 
     img = np.random.default_rng(hw[0]).integers(0, 256, (*hw, 3), dtype=np.uint8)
-    want = eval_transform(img, EvalTransform(resize_short=resize_for(size), crop=size)).astype(int)
+    want = eval_transform(img, EvalTransform(resize_short=encoder_resize(size), crop=size)).astype(int)
     got = crop_resized(img, size).astype(int)
     assert got.shape == want.shape == (size, size, 3)
     diff = np.abs(got - want)

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from halo_jax.geometry import encoder_resize
 from halo_jax.robot.rosenv import ros_missing
 
 pytestmark = pytest.mark.skipif(ros_missing() is not None, reason=str(ros_missing()))
@@ -102,7 +103,7 @@ def _closed_loop(env, tmp, easy, drive_args, sim_args=(), record_topics=None, ma
     try:
         procs["sim"] = subprocess.Popen(
             [*CLI, "sim-ros", "--world", str(easy["dir"] / "world.npz"), "--publish-goal", "--wait-for-driver",
-             "--stop-on-done", "--max-time", str(max_time), "--image-height", str(round(easy["image"] * 256 / 224)),
+             "--stop-on-done", "--max-time", str(max_time), "--image-height", str(encoder_resize(easy["image"])),
              "--result", str(result), *sim_args],
             env=env, stdout=logs["sim"], stderr=subprocess.STDOUT, start_new_session=True)
         procs["drive"] = subprocess.Popen([*CLI, "drive", *drive_args], env=env, stdout=logs["drive"],
@@ -138,7 +139,7 @@ def _in_process(easy, method, *, act=None, score=None):
     robot, image = RobotConfig.jackal(), easy["image"]
     enc = PatchProjEncoder(PatchProjConfig(image_size=image))
     policy, _ = make_policy(method, robot=robot, encoder=enc, act=act, score=score)
-    cfg = SimConfig(robot=robot, camera=CameraConfig.scand_jackal().encoder_view(image, round(image * 256 / 224)),
+    cfg = SimConfig(robot=robot, camera=CameraConfig.scand_jackal().encoder_view(image),
                     dt=0.2, max_steps=40, goal_radius_m=0.5)
     final, trace, _ = run_trials(policy, stack_worlds([easy["world"]]), jnp.zeros(1), jax.random.key(0), cfg)
     steps = int(final.step[0])

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from halo_jax.geometry import CameraConfig
-from halo_jax.robot.controller import build_controller, crop_resized, resize_for
+from halo_jax.robot.controller import build_controller, crop_resized
 from halo_jax.robot.core import DriveCore, NodeConfig
 from halo_jax.robot.presets import node_preset
 from halo_jax.sim.loop import Observation
@@ -34,7 +34,7 @@ def _params(seed: int):
 def vanp_bundles(tmp_path_factory):
     d = tmp_path_factory.mktemp("vanp_drive")
     enc, pol = _params(0)
-    view = CameraConfig.preset("jackal").encoder_view(CROP, resize_for(CROP))
+    view = CameraConfig.preset("jackal").encoder_view(CROP)
     good = export_vanp(d / "vanp.msgpack", enc, pol, TINY, camera=view)
     blind = export_vanp(d / "blind.msgpack", enc, pol, TINY)
     return good, blind

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from halo_jax.geometry import CameraConfig, ground_homography
+from halo_jax.geometry import CameraConfig, encoder_resize, ground_homography
 from halo_jax.viz.actions import (PAPER_GROUPS, actions_figure, episode_goals, evenly_spaced_frames,
                                   policy_actions, show_actions)
 
@@ -85,7 +85,7 @@ def _trunk(size=56):
     grid = size // 14
     return RewardModelConfig(num_patches=grid * grid, feature_dim=8, d_model=8, num_layers=1, num_heads=2,
                              mlp_dim=16, head_hidden=(8,), mask_hw=(2 * grid, 2 * grid), image_size=size,
-                             resize_short=round(size * 256 / 224), encoder="patchproj",
+                             resize_short=encoder_resize(size), encoder="patchproj",
                              transformer_dropout=0.0, head_dropout=0.0)
 
 

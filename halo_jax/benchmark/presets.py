@@ -30,7 +30,7 @@ import math
 
 from halo_jax.data.extract import ExtractConfig
 from halo_jax.errors import InputError
-from halo_jax.geometry import CameraConfig
+from halo_jax.geometry import CameraConfig, encoder_resize
 from halo_jax.nn.geomnet import GeomNetConfig
 from halo_jax.nn.policy import ActionScale, NetworkConfig
 from halo_jax.nn.reward_model import RewardModelConfig
@@ -377,7 +377,7 @@ def _model(image_px: int, encoder: str, *, feature_dim: int = 384, **kw) -> Rewa
     kw.setdefault("aggregation", "modulated_mean")
     # resize_short: DINOv2's 256 / 224 ratio, the preset's resize_px (the camera-consistency test checks it).
     return RewardModelConfig(num_patches=grid * grid, feature_dim=feature_dim, mask_hw=(2 * grid, 2 * grid),
-                             image_size=image_px, resize_short=int(round(image_px * 256 / 224)), encoder=encoder,
+                             image_size=image_px, resize_short=encoder_resize(image_px), encoder=encoder,
                              **kw)
 
 

@@ -161,7 +161,7 @@ def model_camera(config: RewardModelConfig) -> CameraConfig:
     """The camera of the feature grid: the preset after DINOv2's eval transform (`encoder_view`:
     short side -> 256, centre crop 224; for a smaller image_size the same ratio, e.g. 128 / 112)."""
     size = int(config.image_size)
-    return CameraConfig.preset(config.camera).encoder_view(size, int(round(size * 256 / 224)))
+    return CameraConfig.preset(config.camera).encoder_view(size)
 
 
 def train_bytes_per_frame(config: RewardModelConfig, n_actions: int) -> int:

@@ -27,15 +27,11 @@ from typing import Any, Callable
 import numpy as np
 
 from halo_jax.errors import InputError
+from halo_jax.geometry import encoder_resize
 
-__all__ = ["Controller", "build_controller", "image_from_raw", "feature_camera_check", "resize_for", "crop_resized"]
+__all__ = ["Controller", "build_controller", "image_from_raw", "feature_camera_check", "crop_resized"]
 
 _RAW_ENCODINGS = {"rgb8": 3, "bgr8": 3, "mono8": 1, "rgba8": 4, "bgra8": 4}
-
-
-def resize_for(size: int) -> int:
-    """Short side before the centre crop of `size` (DINOv2's 256 for 224; the same ratio otherwise)."""
-    return int(round(size * 256 / 224))
 
 
 def image_from_raw(data: bytes, height: int, width: int, encoding: str, step: int) -> np.ndarray:
@@ -55,7 +51,7 @@ def image_from_raw(data: bytes, height: int, width: int, encoding: str, step: in
 
 
 def crop_resized(image: np.ndarray, size: int) -> np.ndarray:
-    """`eval_transform(image)`'s crop (short side -> resize_for(size), bicubic; centre `size` crop)
+    """`eval_transform(image)`'s crop (short side -> encoder_resize(size), bicubic; centre `size` crop)
     at about half the cost: PIL resamples only the source box that maps onto the crop. PIL places
     output pixel i of a box at box_0 + (i + 1/2) * scale with the filter window clipped to the
     whole image, so the crop's pixels get the taps of the full resize up to float rounding of the
@@ -64,7 +60,7 @@ def crop_resized(image: np.ndarray, size: int) -> np.ndarray:
 
     from halo_jax.data.features import EvalTransform
 
-    g = EvalTransform(resize_short=resize_for(size), crop=size).geometry(image.shape[0], image.shape[1])
+    g = EvalTransform(resize_short=encoder_resize(size), crop=size).geometry(image.shape[0], image.shape[1])
     rh, rw = g["resized_hw"]
     t, l = g["crop_top"], g["crop_left"]
     if (rh, rw) == image.shape[:2]:
@@ -80,7 +76,7 @@ def _close(a, b) -> bool:
 
 def feature_camera_check(robot_camera, bundle_camera, size: int, where: str) -> None:
     """InputError unless `robot_camera`'s encoder view at crop `size` is the bundle's feature camera."""
-    view = robot_camera.encoder_view(size, resize_for(size))
+    view = robot_camera.encoder_view(size)
     mismatch = [f.name for f in dataclasses.fields(view)
                 if not _close(getattr(view, f.name), getattr(bundle_camera, f.name))]
     if mismatch:
@@ -185,7 +181,7 @@ class Controller:
         if self.needs_camera:  # the decoder's first call is slow too (codec and resampler set-up)
             from halo_jax.data.episode import encode_jpeg
 
-            h = max(self.image_size, resize_for(self.image_size))
+            h = max(self.image_size, encoder_resize(self.image_size))
             frame = np.zeros((h, int(h * self.camera.width / self.camera.height), 3), np.uint8)
             feats = self.encode(self.decode(encode_jpeg(frame)))
         self.act(feats, np.full(self.beams, np.inf, np.float32), np.zeros(2), np.array([1.0, 0.0]))

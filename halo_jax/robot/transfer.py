@@ -25,7 +25,7 @@ from __future__ import annotations
 import dataclasses
 
 from halo_jax.errors import InputError
-from halo_jax.geometry import CameraConfig
+from halo_jax.geometry import CameraConfig, encoder_resize
 from halo_jax.robots import RobotConfig
 
 __all__ = ["DeploymentView", "deployment_view", "load_reward_on"]
@@ -59,7 +59,7 @@ def _resize_for(train_camera: CameraConfig, resize_short: int | None) -> int:
     # The bundle's crop is square (image_size); DINOv2's eval transform resizes the short side
     # to 256 / 224 of it, which the bundles' configs record as resize_short.
     size = int(train_camera.width)
-    return int(resize_short) if resize_short is not None else int(round(size * 256 / 224))
+    return int(resize_short) if resize_short is not None else encoder_resize(size)
 
 
 def deployment_view(robot: str | RobotConfig, train_camera: CameraConfig, *,

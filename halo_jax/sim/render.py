@@ -73,10 +73,7 @@ class RenderConfig:
 def default_camera(preset: str = "jackal", size: int = 224) -> CameraConfig:
     """The robot preset's camera as the encoder sees it (`CameraConfig.encoder_view`: DINOv2's
     resize 256 + centre crop 224), scaled to `size` x `size` for smaller renders."""
-    cam = CameraConfig.preset(preset)
-    if size == 224:
-        return cam.encoder_view()
-    return cam.encoder_view(size, int(round(size * 256 / 224)))
+    return CameraConfig.preset(preset).encoder_view(size)
 
 
 @functools.lru_cache(maxsize=32)
