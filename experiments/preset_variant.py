@@ -19,7 +19,8 @@
 paper: 1/5; HALO + DWA keeps its own);
 `--iql-beta 10` sets every IQL run's inverse temperature (`PolicyTrainConfig.beta`; CORL: 3);
 `--grid-augmentation` stores every frame's grid actions with their rewards for the critics
-(`TransitionConfig.grid_augmentation`);
+(`TransitionConfig.grid_augmentation`), and with it `--iql-grid-actor` lets every IQL actor regress on each
+candidate, weighted by its own advantage (`PolicyTrainConfig.grid_actor`);
 `--reward-schedule 12 2 10` trains the reward models 12 epochs: a 2-epoch warm-up, then a 10-epoch
 cosine cycle (the standard preset's schedule on its previous 24 + 12 drives).
 Changes only what is asked (every other value is the preset's), records the changes in the run's
@@ -112,6 +113,11 @@ def _variant(p, a):
     if a.grid_augmentation:
         p = dataclasses.replace(p, transitions=dataclasses.replace(p.transitions, grid_augmentation=True))
         changes["transitions.grid_augmentation"] = True
+    if a.iql_grid_actor:  # every IQL run's actor, over the candidates the grid augmentation stores
+        if not p.transitions.grid_augmentation:
+            raise InputError("--iql-grid-actor: needs --grid-augmentation (the grid's candidates and their rewards)")
+        p = dataclasses.replace(p, iql=dataclasses.replace(p.iql, grid_actor=True))
+        changes["iql.grid_actor"] = True
     return p, changes
 
 
@@ -154,6 +160,9 @@ def _parser() -> OneLineParser:
                     "rewards (paper: 1/5)")
     ap.add_argument("--grid-augmentation", action="store_true",
                     help="TransitionConfig.grid_augmentation: the critics also learn every frame's grid actions")
+    ap.add_argument("--iql-grid-actor", action="store_true",
+                    help="PolicyTrainConfig.grid_actor: the IQL actors regress on every grid candidate, each "
+                    "weighted by its own advantage (with --grid-augmentation)")
     ap.add_argument("--no-progress", action="store_true")
     return ap
 

@@ -47,6 +47,7 @@ def test_preset_variant_bad_input_is_one_line_exit_2(tmp_path, bad_input):
                          (["--halo-weight", "nan", "--out", tmp_path / "o"], "halo_weight"),
                          (["--iql-beta", "0", "--out", tmp_path / "o"], "--beta"),
                          (["--iql-beta", "inf", "--out", tmp_path / "o"], "--beta"),
+                         (["--iql-grid-actor", "--out", tmp_path / "o"], "--iql-grid-actor"),
                          (["--reward-schedule", "5", "1", "--out", tmp_path / "o"], "--reward-schedule"),
                          (["--reward-schedule", "5", "-1", "4", "--out", tmp_path / "o"], "--reward-schedule"),
                          (["--reward-schedule", "5", "5", "4", "--out", tmp_path / "o"], "--reward-schedule"),
@@ -106,6 +107,17 @@ def test_preset_variant_changes_only_what_it_names(load_script):
     assert float(default_policy_hparams(p.policy_config("iql"))["beta"]) == 10.0
     assert float(default_policy_hparams(base.policy_config("iql"))["beta"]) == 3.0
     assert p.to_dict()["iql"]["beta"] == 10.0 and "beta" not in base.to_dict()["iql"]
+    # IQL's actor over the grid's candidates: a static flag of every IQL run's algorithm, left out
+    # of the config when off.
+    from halo_jax.rl.train import _algo_config
+
+    p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--grid-augmentation",
+                                                              "--iql-grid-actor"]))
+    assert changes == {"transitions.grid_augmentation": True, "iql.grid_actor": True}
+    assert dataclasses.replace(p, iql=base.iql, transitions=base.transitions) == base
+    assert _algo_config(p.policy_config("iql"), None).grid_actor
+    assert not _algo_config(base.policy_config("iql"), None).grid_actor
+    assert p.to_dict()["iql"]["grid_actor"] is True and "grid_actor" not in base.to_dict()["iql"]
     # GeomNet: its 13 features per patch for the reward model and the critics' trunk alike.
     p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--encoder", "geomnet"]))
     assert changes == {"encoder": "geomnet"} and p.encoder == "geomnet"

@@ -141,6 +141,53 @@ def test_grid_q_loss_vmaps_over_the_grid():
     np.testing.assert_allclose(full, np.mean(singles), rtol=1e-5)
 
 
+def test_grid_actor_loss_hand_value():
+    """Over the candidates: each one's nll weighted by its own clamped exp(beta A), the mean of all."""
+    b = dummy_batch(NETS.config, 2, 3)
+    cands = jnp.array([[[0.1, -0.2], [0.5, 0.5], [-0.3, 0.0]], [[0.0, 0.0], [0.9, -0.9], [0.2, 0.4]]])
+    b = b.replace(grid_actions=cands)
+    params = NETS.policy.init(jax.random.key(0), b.features, b.goal)
+    adv = jnp.array([[-1.0, 0.5, 10.0], [0.0, 2.0, -0.2]])
+    loss, info = actor_loss(params, NETS, b, adv, 3.0, 100.0, cands)
+    mean, log_std = (np.asarray(x) for x in NETS.policy.apply(params, b.features, b.goal))
+    z = (np.asarray(cands) - mean[:, None]) / np.exp(log_std)
+    nll = -np.sum(-0.5 * z ** 2 - log_std - 0.5 * np.log(2 * np.pi), -1)  # (2, 3)
+    w = np.array([[np.exp(-3.0), np.exp(1.5), 100.0], [1.0, 100.0, np.exp(-0.6)]])  # exp(30), exp(6) clamped
+    np.testing.assert_allclose(loss, np.mean(w * nll), rtol=1e-5)
+    np.testing.assert_allclose(info["actor/exp_adv_mean"], w.mean(), rtol=1e-6)
+
+
+def test_grid_actor_update_weighs_each_candidate_against_the_recorded_actions_v():
+    """`IQLConfig.grid_actor`: the critics and V take the same step as without it (up to float
+    rounding: the target critics run on all five candidates); the actor's advantages are every
+    candidate's min target Q minus V(s), recomputed here."""
+    import dataclasses
+
+    from halo_jax.nn.policy import twin_q
+
+    cfg = IQLConfig(micro_batch=0)
+    agent = jax.jit(lambda k: init_iql(k, cfg, NETS, 5))(jax.random.key(0))
+    b = _batch(jax.random.key(6), n=8, grid=5)
+    update = jax.jit(iql_update)
+    plain, pi = update(agent, b)
+    grid, gi = update(agent.replace(config=dataclasses.replace(cfg, grid_actor=True)), b)
+    # The optimiser states hold the gradients (as in the chunked test below).
+    for name in ("value_opt", "critic_opt"):
+        for x, y in zip(jax.tree.leaves(getattr(plain, name)), jax.tree.leaves(getattr(grid, name))):
+            x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+            np.testing.assert_allclose(y, x, rtol=1e-5, atol=1e-5 * np.abs(x).max() + 1e-30, err_msg=name)
+    for k in ("value/loss", "critic/loss", "critic/target_q_mean"):
+        np.testing.assert_allclose(float(gi[k]), float(pi[k]), rtol=1e-6, err_msg=k)
+    assert any(not np.allclose(x, y) for x, y in zip(jax.tree.leaves(plain.actor), jax.tree.leaves(grid.actor)))
+    tq, v = jax.jit(lambda a: (twin_q(NETS.q, a.target_critic, b.features, b.goal, b.grid_actions),
+                               NETS.value.apply(a.value, b.features, b.goal)))(agent)
+    u = np.min(np.asarray(tq), 0) - np.asarray(v)[:, None]  # (8, 5)
+    np.testing.assert_allclose(gi["actor/adv_mean"], u.mean(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(gi["actor/exp_adv_mean"], np.minimum(np.exp(3.0 * u), 100.0).mean(), rtol=1e-5)
+    # The recorded action's column is the plain run's advantage.
+    np.testing.assert_allclose(pi["actor/adv_mean"], u[:, 2].mean(), rtol=1e-5, atol=1e-6)
+
+
 @pytest.mark.parametrize("algo, grid", [("iql", 5), ("td3bc", 0)])
 def test_chunked_critic_update_equals_the_whole_batch(algo, grid):
     """micro_batch = 2 (4 chunks of the 8 frames) gives the whole-batch update and metrics."""

@@ -152,6 +152,16 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run_and_bundle_round_trip(r
     assert resumed["step"] == 6 and resumed["history"] == ref["history"]
 
 
+def test_grid_actor_without_grid_actions_is_refused_before_anything_is_written(rl_data, tmp_path):
+    import dataclasses
+
+    from halo_jax.errors import InputError
+
+    with pytest.raises(InputError, match="grid_actor.*grid_augmentation"):
+        fit_policy(rl_data[1], tmp_path / "run", dataclasses.replace(CFG, grid_actor=True), NETS, progress=False)
+    assert not (tmp_path / "run").exists()
+
+
 def test_cli_bad_input_exit_2_one_line(tmp_path, bad_input):
     run = tmp_path / "run"
     bad_input.check(["train-policy", tmp_path / "nope", "--out", run], outputs=[run], match="not an episode directory")

@@ -250,8 +250,8 @@ class BenchmarkPreset:
         written before the field still match.
       halo_weight: lambda_halo of the offline policies' relabelled rewards, HALO's and the oracle
         rung's (paper: 1/5; HALO + DWA's is `dwa.lambda_halo`); left out of `to_dict` at the
-        paper's value, so the manifests of runs written before the field still match (so is
-        the loops' IQL `beta` at CORL's 3).
+        paper's value, so the manifests of runs written before the field still match (so are
+        the loops' IQL `beta` at CORL's 3 and `grid_actor` off).
     """
 
     name: str
@@ -358,9 +358,11 @@ class BenchmarkPreset:
             del d["geomnet"]
         if self.halo_weight == PAPER_HALO_WEIGHT:
             del d["halo_weight"]
-        for loop in ("iql", "td3bc", "bc"):  # IQL's beta, in the configs of runs that set another
+        for loop in ("iql", "td3bc", "bc"):  # IQL's beta and grid actor, in the configs of runs that set them
             if d[loop] is not None and d[loop]["beta"] == IQL_BETA:
                 del d[loop]["beta"]
+            if d[loop] is not None and not d[loop]["grid_actor"]:
+                del d[loop]["grid_actor"]
         return d
 
     def reward_config(self, kind: str) -> RewardConfig:

@@ -10,7 +10,9 @@ Each loss reads only parameters from before the update, so the three gradients a
 the same old parameters and applied together: exactly CORL's sequential result.
 
 With grid augmentation the Q loss is averaged over the G grid actions of every frame (their own
-rewards, the recorded s'); V and the actor read the recorded action only.
+rewards, the recorded s'); V and the actor read the recorded action only, unless
+`IQLConfig.grid_actor` (ours) lets the actor's regression run over every candidate, each weighted
+by its own advantage min_i Q_target_i(s, a_g) - V(s).
 
 Cost notes (the Q networks dominate; see docs/rl.md for the measured effect of each):
 - the twin critics are stacked parameters applied in one graph (`twin_q`);
@@ -68,6 +70,11 @@ class IQLConfig:
         128 MiB of the critics' activations, 4 for the paper's networks; the whole batch on a
         GPU; 0 = the whole batch). The Q loss and V's target are per-frame, so the
         chunked update equals the whole-batch one up to float rounding (`halo_jax.training.microbatch`).
+      grid_actor: with grid augmentation, the actor's advantage-weighted regression runs over every
+        grid candidate of a frame, each weighted by exp(beta (min_i Q_target_i(s, a_g) - V(s))),
+        so the reward's ranking of the candidates reaches the actor (ours; off: CORL's IQL, the
+        recorded action only). V still regresses on the recorded action; without grid actions
+        the flag changes nothing.
     """
 
     expectile: float = 0.7
@@ -84,6 +91,7 @@ class IQLConfig:
     schedule: str = "cosine"
     restart_steps: int | None = None
     restart_mult: int = 1
+    grid_actor: bool = False
 
     def __post_init__(self):
         if self.schedule not in ACTOR_SCHEDULES:
@@ -176,11 +184,17 @@ def critic_loss(critic_params, nets: Networks, batch: Batch, next_v, discount: f
     return loss, info
 
 
-def actor_loss(actor_params, nets: Networks, batch: Batch, adv, beta: float, exp_adv_max: float):
-    """Advantage-weighted regression: E[min(exp(beta A), max) * -log pi(a | s)] -> (loss, info)."""
+def actor_loss(actor_params, nets: Networks, batch: Batch, adv, beta: float, exp_adv_max: float, actions=None):
+    """Advantage-weighted regression: E[min(exp(beta A), max) * -log pi(a | s)] -> (loss, info).
+
+    adv: (B,) for the recorded actions; with `actions` (B, G, 2) (the grid's candidates,
+    `IQLConfig.grid_actor`), (B, G): each candidate's own advantage, the mean over both axes."""
     exp_adv = jnp.minimum(jnp.exp(beta * jax.lax.stop_gradient(adv)), exp_adv_max)
     mean, log_std = nets.policy.apply(actor_params, batch.features, batch.goal)
-    nll = -gaussian_log_prob(mean, log_std, batch.action)
+    if actions is None:
+        nll = -gaussian_log_prob(mean, log_std, batch.action)
+    else:
+        nll = -gaussian_log_prob(mean[:, None], log_std if log_std.ndim == 1 else log_std[:, None], actions)
     loss = jnp.mean(exp_adv * nll)
     info = {"actor/loss": loss, "actor/adv_mean": jnp.mean(adv), "actor/adv_std": jnp.std(adv),
             "actor/exp_adv_mean": jnp.mean(exp_adv), "actor/nll": jnp.mean(nll),
@@ -209,26 +223,36 @@ def iql_update(agent: IQLAgent, batch: Batch):
     """One IQL update: (agent, batch) -> (agent, info of scalars). Pure; jit it (or scan it)."""
     c, nets, hp = agent.config, agent.nets, agent.hparams
     next_v = jax.lax.stop_gradient(nets.value.apply(agent.value, batch.next_features, batch.next_goal))
+    grid_actor = c.grid_actor and batch.grid_actions is not None
+    ref = batch_actions(batch)[2]
 
     def critic_chunk(critic, chunk_v, j):
         # The twin critics (online with gradient, target without) on a chunk of the batch.
         chunk, next_v_chunk = chunk_v
-        actions, _, ref = batch_actions(chunk)
+        actions, _, _ = batch_actions(chunk)
         masks = action_masks(actions, nets.config, nets.camera)  # once per chunk, shared below
-        target_qs = twin_q(nets.q, agent.target_critic, chunk.features, chunk.goal,
-                           actions[:, ref:ref + 1], None if masks is None else masks[:, ref:ref + 1])[..., 0]
+        t_actions, t_masks = actions, masks
+        if not grid_actor:  # the target critics at the recorded action only
+            t_actions, t_masks = actions[:, ref:ref + 1], None if masks is None else masks[:, ref:ref + 1]
+        target_qs = twin_q(nets.q, agent.target_critic, chunk.features, chunk.goal, t_actions, t_masks)
         loss, info = critic_loss(critic, nets, chunk, next_v_chunk, hp["discount"], masks)
-        return loss, (info, jax.lax.stop_gradient(jnp.min(target_qs, axis=0)))
+        return loss, (info, jax.lax.stop_gradient(jnp.min(target_qs, axis=0)))  # (chunk, G or 1)
 
     k = critic_chunks(c.micro_batch, c.num_critics, nets, batch)
     chunked = batch.replace(next_features=None, next_goal=None)  # the critics do not read s'
-    (_, (q_info, target_q)), q_grad = accumulate(critic_chunk, k)(agent.critic, (chunked, next_v))
-    q_info, target_q = combine_info(q_info), merge(target_q)
+    (_, (q_info, target_qs)), q_grad = accumulate(critic_chunk, k)(agent.critic, (chunked, next_v))
+    q_info, target_qs = combine_info(q_info), merge(target_qs)
+    target_q = target_qs[:, ref] if grid_actor else target_qs[:, 0]
 
     (_, (v_info, adv)), v_grad = jax.value_and_grad(value_loss, has_aux=True)(
         agent.value, nets, batch, target_q, hp["expectile"])
+    if grid_actor:  # each candidate's advantage against the same V(s)
+        v = nets.value.apply(agent.value, batch.features, batch.goal)
+        adv, actor_actions = target_qs - v[:, None], batch.grid_actions
+    else:
+        actor_actions = None
     (_, a_info), a_grad = jax.value_and_grad(actor_loss, has_aux=True)(
-        agent.actor, nets, batch, adv, hp["beta"], c.exp_adv_max)
+        agent.actor, nets, batch, adv, hp["beta"], c.exp_adv_max, actor_actions)
 
     # The actor's learning rate: CORL's CosineAnnealingLR(T_max = max_steps) by default.
     actor_lr = hp["actor_lr"] * c.actor_lr_factor(agent.step)

@@ -72,6 +72,9 @@ class PolicyTrainConfig:
       beta: IQL's inverse temperature of the advantage weights exp(beta A), passed to
         `IQLConfig.beta` (CORL and the IQL paper's locomotion value: 3; TD3-BC and BC do not
         read it).
+      grid_actor: IQL's actor regresses on every grid candidate, each weighted by its own
+        advantage (`IQLConfig.grid_actor`, ours; off: CORL's IQL). Needs transitions with grid
+        actions (`TransitionConfig.grid_augmentation`); TD3-BC and BC do not read it.
     """
 
     algo: str = "iql"
@@ -87,6 +90,7 @@ class PolicyTrainConfig:
     actor_schedule: str = "cosine"
     alpha: float = TD3BCConfig.alpha
     beta: float = IQLConfig.beta
+    grid_actor: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
@@ -191,7 +195,7 @@ def _algo_config(config: PolicyTrainConfig, algo_config):
         return algo_config
     if config.algo == "iql":
         return IQLConfig(max_steps=config.steps, micro_batch=config.micro_batch, schedule=config.actor_schedule,
-                         beta=config.beta)
+                         beta=config.beta, grid_actor=config.grid_actor)
     if config.algo == "bc":
         return BCConfig(max_steps=config.steps)
     return TD3BCConfig(micro_batch=config.micro_batch, alpha=config.alpha)
@@ -335,6 +339,9 @@ def fit_policy(data, out_dir, config: PolicyTrainConfig, nets: Networks, algo_co
 
     pdata = PolicyData.from_offline(data, config.val_max, nets.config)
     grid = _grid(data)
+    if config.grid_actor and config.algo == "iql" and not grid:
+        raise InputError("grid_actor: IQL's actor over the grid's candidates needs transitions with grid "
+                         "actions (TransitionConfig.grid_augmentation)")
     # The seeds are no part of the per-seed functions (they only pick the init keys): runs that
     # differ only in their seeds share one set of functions, so one trace and one compilation.
     fns = make_policy_functions(dataclasses.replace(config, seeds=(0,)), nets, algo_config, grid)
