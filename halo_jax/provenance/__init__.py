@@ -178,7 +178,8 @@ CLASS_LABELS: dict[str, Label] = {
     "PolicyTrainConfig.actor_schedule": _ours("cosine decay, CORL's IQL (the paper preset sets the appendix's "
                                               "warm restarts for IQL)"),
     "PolicyTrainConfig.beta": _paper(f"IQL's beta = 3, CORL's default, unused by TD3-BC and BC; {POL}"),
-    "PolicyTrainConfig.grid_actor": _ours("off: CORL's IQL, whose actor reads the recorded action only"),
+    "PolicyTrainConfig.grid_actor": _ours("off: CORL's IQL, whose actor reads the recorded action only; "
+                                          "on, measured no better"),
     "PolicyTrainConfig.alpha": _paper(f"TD3-BC's alpha = 2.5, CORL's default, unused by IQL and BC; {POL}"),
     # --- planners (appendix, Baselines and Classical Control Details)
     "DWAConfig.n_v": _paper(f"25 = 5 x 5 samples, {DWA}"),
