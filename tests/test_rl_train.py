@@ -157,9 +157,12 @@ def test_grid_actor_without_grid_actions_is_refused_before_anything_is_written(r
 
     from halo_jax.errors import InputError
 
+    cfg = dataclasses.replace(CFG, grid_actor=True)
     with pytest.raises(InputError, match="grid_actor.*grid_augmentation"):
-        fit_policy(rl_data[1], tmp_path / "run", dataclasses.replace(CFG, grid_actor=True), NETS, progress=False)
+        fit_policy(rl_data[1], tmp_path / "run", cfg, NETS, progress=False)
     assert not (tmp_path / "run").exists()
+    with pytest.raises(InputError, match="grid_actor.*grid_augmentation"):  # the pure run alike
+        make_policy_train(cfg, NETS, rl_data[1])
 
 
 def test_cli_bad_input_exit_2_one_line(tmp_path, bad_input):

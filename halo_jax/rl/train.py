@@ -212,6 +212,9 @@ def make_policy_functions(config: PolicyTrainConfig, nets: Networks, algo_config
     """init / call / evaluate for `config.algo`, one seed each (cached: equal arguments give the
     same functions, so their jitted versions compile once per process)."""
     ac = _algo_config(config, algo_config)
+    if getattr(ac, "grid_actor", False) and not grid:
+        raise InputError("grid_actor: IQL's actor over the grid's candidates needs transitions with grid "
+                         "actions (TransitionConfig.grid_augmentation)")
     init_agent = {"iql": init_iql, "td3bc": init_td3bc, "bc": init_bc}[config.algo]
     update_k = {"iql": iql_update_k, "td3bc": td3bc_update_k, "bc": bc_update_k}[config.algo]
 
@@ -339,9 +342,6 @@ def fit_policy(data, out_dir, config: PolicyTrainConfig, nets: Networks, algo_co
 
     pdata = PolicyData.from_offline(data, config.val_max, nets.config)
     grid = _grid(data)
-    if config.grid_actor and config.algo == "iql" and not grid:
-        raise InputError("grid_actor: IQL's actor over the grid's candidates needs transitions with grid "
-                         "actions (TransitionConfig.grid_augmentation)")
     # The seeds are no part of the per-seed functions (they only pick the init keys): runs that
     # differ only in their seeds share one set of functions, so one trace and one compilation.
     fns = make_policy_functions(dataclasses.replace(config, seeds=(0,)), nets, algo_config, grid)
