@@ -358,11 +358,12 @@ class BenchmarkPreset:
             del d["geomnet"]
         if self.halo_weight == PAPER_HALO_WEIGHT:
             del d["halo_weight"]
-        for loop in ("iql", "td3bc", "bc"):  # IQL's beta and grid actor, in the configs of runs that set them
-            if d[loop] is not None and d[loop]["beta"] == IQL_BETA:
-                del d[loop]["beta"]
-            if d[loop] is not None and not d[loop]["grid_actor"]:
-                del d[loop]["grid_actor"]
+        for loop in (d[k] for k in ("iql", "td3bc", "bc") if d[k] is not None):
+            # IQL's beta and grid actor, in the configs of runs that set them
+            if loop["beta"] == IQL_BETA:
+                del loop["beta"]
+            if not loop["grid_actor"]:
+                del loop["grid_actor"]
         return d
 
     def reward_config(self, kind: str) -> RewardConfig:

@@ -165,12 +165,12 @@ def expectile_loss(diff, expectile: float):
 
 
 def value_loss(value_params, nets: Networks, batch: Batch, target_q, expectile: float):
-    """V's expectile regression on min_i Q_target_i(s, a): -> (loss, (info, advantage (B,)))."""
+    """V's expectile regression on min_i Q_target_i(s, a): -> (loss, (info, V(s) (B,)))."""
     v = nets.value.apply(value_params, batch.features, batch.goal)
     adv = target_q - v
     loss = jnp.mean(expectile_loss(adv, expectile))
     info = {"value/loss": loss, "value/v_mean": jnp.mean(v), "value/v_min": jnp.min(v), "value/v_max": jnp.max(v)}
-    return loss, (info, adv)
+    return loss, (info, v)
 
 
 def critic_loss(critic_params, nets: Networks, batch: Batch, next_v, discount: float, masks=None):
@@ -244,13 +244,12 @@ def iql_update(agent: IQLAgent, batch: Batch):
     q_info, target_qs = combine_info(q_info), merge(target_qs)
     target_q = target_qs[:, ref] if grid_actor else target_qs[:, 0]
 
-    (_, (v_info, adv)), v_grad = jax.value_and_grad(value_loss, has_aux=True)(
+    (_, (v_info, v)), v_grad = jax.value_and_grad(value_loss, has_aux=True)(
         agent.value, nets, batch, target_q, hp["expectile"])
     if grid_actor:  # each candidate's advantage against the same V(s)
-        v = nets.value.apply(agent.value, batch.features, batch.goal)
         adv, actor_actions = target_qs - v[:, None], batch.grid_actions
     else:
-        actor_actions = None
+        adv, actor_actions = target_q - v, None
     (_, a_info), a_grad = jax.value_and_grad(actor_loss, has_aux=True)(
         agent.actor, nets, batch, adv, hp["beta"], c.exp_adv_max, actor_actions)
 

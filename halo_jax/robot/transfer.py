@@ -25,7 +25,7 @@ from __future__ import annotations
 import dataclasses
 
 from halo_jax.errors import InputError
-from halo_jax.geometry import CameraConfig, encoder_resize
+from halo_jax.geometry import CameraConfig
 from halo_jax.robots import RobotConfig
 
 __all__ = ["DeploymentView", "deployment_view", "load_reward_on"]
@@ -55,13 +55,6 @@ class DeploymentView:
         return self.train_camera == self.render_camera
 
 
-def _resize_for(train_camera: CameraConfig, resize_short: int | None) -> int:
-    # The bundle's crop is square (image_size); DINOv2's eval transform resizes the short side
-    # to 256 / 224 of it, which the bundles' configs record as resize_short.
-    size = int(train_camera.width)
-    return int(resize_short) if resize_short is not None else encoder_resize(size)
-
-
 def deployment_view(robot: str | RobotConfig, train_camera: CameraConfig, *,
                     resize_short: int | None = None) -> DeploymentView:
     """The cameras for evaluating a bundle whose feature camera is `train_camera` on `robot`.
@@ -84,7 +77,8 @@ def deployment_view(robot: str | RobotConfig, train_camera: CameraConfig, *,
         raise InputError(f"camera: the bundle's feature camera is {train_camera.width}x{train_camera.height}, "
                          "not a square encoder crop")
     size = int(train_camera.width)
-    render = CameraConfig.preset(robot.camera).encoder_view(size, _resize_for(train_camera, resize_short))
+    # The bundles' configs record DINOv2's resize as resize_short; None: encoder_view's default ratio.
+    render = CameraConfig.preset(robot.camera).encoder_view(size, resize_short)
     return DeploymentView(robot=robot, train_camera=train_camera, render_camera=render, mask_camera=render)
 
 
