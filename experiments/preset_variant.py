@@ -9,6 +9,7 @@
 `--td3bc-alpha 0.1` sets every TD3-BC run's alpha (`PolicyTrainConfig.alpha`);
 `--start-jitter 0.4 0.25` starts each training drive up to 0.4 m and 0.25 rad off its world's start;
 `--oncoming-walkers 2` adds two walkers to each expert drive, towards the robot (`DriveConfig.oncoming_walkers`);
+`--danger-keep 0.2` cuts each danger drive 0.2 s before its collision instead of 1 s (`DriveConfig.danger_keep_s`);
 `--steer-noise 0.5` makes the training drives' expert an unsteady driver (`DriveConfig.steer_noise`, rad/s);
 `--final-goal-share 0.5` aims half the hindsight stretches at the drive's own destination (`TransitionConfig.final_goal_share`);
 `--goal-clip 0` gives the policy, V and Q networks the goal's distance unclipped (`NetworkConfig.goal_clip_m`);
@@ -21,6 +22,8 @@ paper: 1/5; HALO + DWA keeps its own);
 `--grid-augmentation` stores every frame's grid actions with their rewards for the critics
 (`TransitionConfig.grid_augmentation`), and with it `--iql-grid-actor` lets every IQL actor regress on each
 candidate, weighted by its own advantage (`PolicyTrainConfig.grid_actor`);
+`--danger-recorded-last` puts each danger frame's recorded action in the reward model's candidates, in
+place of the least preferred one (`DatasetConfig.danger_recorded_last`; the privileged rung's models too);
 `--reward-schedule 12 2 10` trains the reward models 12 epochs: a 2-epoch warm-up, then a 10-epoch
 cosine cycle (the standard preset's schedule on its previous 24 + 12 drives).
 Changes only what is asked (every other value is the preset's), records the changes in the run's
@@ -54,6 +57,8 @@ def _variant(p, a):
         drives["oncoming_walkers"] = a.oncoming_walkers
     if a.steer_noise is not None:
         drives["steer_noise"] = a.steer_noise
+    if a.danger_keep is not None:
+        drives["danger_keep_s"] = a.danger_keep
     if drives:
         p = dataclasses.replace(p, drives=dataclasses.replace(p.drives, **drives))
         changes.update({f"drives.{k}": v for k, v in drives.items()})
@@ -118,6 +123,10 @@ def _variant(p, a):
             raise InputError("--iql-grid-actor: needs --grid-augmentation (the grid's candidates and their rewards)")
         p = dataclasses.replace(p, iql=dataclasses.replace(p.iql, grid_actor=True))
         changes["iql.grid_actor"] = True
+    if a.danger_recorded_last:  # every reward model's dataset, the privileged rung's included
+        data = dataclasses.replace(p.reward.data, danger_recorded_last=True)
+        p = dataclasses.replace(p, reward=dataclasses.replace(p.reward, data=data))
+        changes["reward.data.danger_recorded_last"] = True
     return p, changes
 
 
@@ -127,6 +136,9 @@ def _parser() -> OneLineParser:
     ap.add_argument("--out", required=True)
     ap.add_argument("--expert-drives", type=count, default=None, help="DriveConfig.expert_drives")
     ap.add_argument("--danger-drives", type=count, default=None, help="DriveConfig.danger_drives")
+    ap.add_argument("--danger-keep", type=float, default=None, metavar="S",
+                    help="DriveConfig.danger_keep_s: a danger drive keeps its frames until its held action "
+                    "would collide within S s")
     ap.add_argument("--policy-steps", type=count, default=None, help="the IQL and TD3-BC runs' updates")
     ap.add_argument("--td3bc-alpha", type=float, default=None, help="the TD3-BC runs' alpha (PolicyTrainConfig.alpha)")
     ap.add_argument("--reward-epochs", type=count, default=None, help="RewardTrainConfig.epochs")
@@ -163,6 +175,9 @@ def _parser() -> OneLineParser:
     ap.add_argument("--iql-grid-actor", action="store_true",
                     help="PolicyTrainConfig.grid_actor: the IQL actors regress on every grid candidate, each "
                     "weighted by its own advantage (with --grid-augmentation)")
+    ap.add_argument("--danger-recorded-last", action="store_true",
+                    help="DatasetConfig.danger_recorded_last: each danger frame's recorded action replaces the "
+                    "reward model's least preferred candidate")
     ap.add_argument("--no-progress", action="store_true")
     return ap
 

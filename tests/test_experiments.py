@@ -37,6 +37,8 @@ def test_preset_variant_bad_input_is_one_line_exit_2(tmp_path, bad_input):
                          (["--oncoming-walkers", "two", "--out", tmp_path / "o"], "--oncoming-walkers"),
                          (["--steer-noise", "-0.5", "--out", tmp_path / "o"], "drives.steer_noise"),
                          (["--steer-noise", "inf", "--out", tmp_path / "o"], "drives.steer_noise"),
+                         (["--danger-keep", "-0.5", "--out", tmp_path / "o"], "drives.danger_keep_s"),
+                         (["--danger-keep", "nan", "--out", tmp_path / "o"], "drives.danger_keep_s"),
                          (["--pooling", "max", "--out", tmp_path / "o"], "--pooling"),
                          (["--grid-side", "0", "--out", tmp_path / "o"], "--grid-side"),
                          (["--goal-clip", "-1", "--out", tmp_path / "o"], "goal_clip_m"),
@@ -81,6 +83,9 @@ def test_preset_variant_changes_only_what_it_names(load_script):
     p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--steer-noise", "0.5"]))
     assert changes == {"drives.steer_noise": 0.5} and p.drives.steer_noise == 0.5
     assert dataclasses.replace(p, drives=base.drives) == base and base.drives.steer_noise == 0.0
+    p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--danger-keep", "0.2"]))
+    assert changes == {"drives.danger_keep_s": 0.2} and p.drives.danger_keep_s == 0.2
+    assert dataclasses.replace(p, drives=base.drives) == base and base.drives.danger_keep_s == 1.0
     p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--pooling", "grid"]))
     assert changes == {"networks.pooling": "grid"} and p.networks.pooling == "grid"
     assert dataclasses.replace(p, networks=base.networks) == base and base.networks.pooling == "mean"
@@ -118,6 +123,14 @@ def test_preset_variant_changes_only_what_it_names(load_script):
     assert _algo_config(p.policy_config("iql"), None).grid_actor
     assert not _algo_config(base.policy_config("iql"), None).grid_actor
     assert p.to_dict()["iql"]["grid_actor"] is True and "grid_actor" not in base.to_dict()["iql"]
+    # The danger frames' recorded actions among the reward model's candidates: every reward
+    # model's dataset (the privileged rung's view keeps it), left out of the config when off.
+    p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--danger-recorded-last"]))
+    assert changes == {"reward.data.danger_recorded_last": True}
+    assert dataclasses.replace(p, reward=base.reward) == base
+    assert p.reward.data.danger_recorded_last and p.privileged_view().reward.data.danger_recorded_last
+    assert p.to_dict()["reward"]["data"]["danger_recorded_last"] is True
+    assert "danger_recorded_last" not in base.to_dict()["reward"]["data"]
     # GeomNet: its 13 features per patch for the reward model and the critics' trunk alike.
     p, changes = mod._variant(base, mod._parser().parse_args(["--out", "o", "--encoder", "geomnet"]))
     assert changes == {"encoder": "geomnet"} and p.encoder == "geomnet"

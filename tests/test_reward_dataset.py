@@ -41,6 +41,47 @@ def test_frames_references_and_targets(tmp_path, train_data):
     np.testing.assert_array_equal(ds.gather_features(rows), f[ds.frame_index[rows]])
 
 
+def test_danger_recorded_last_puts_the_recorded_action_in_place_of_the_least_preferred(tmp_path, train_data):
+    from halo_jax.data.episode import read_episode
+    from halo_jax.reward.train import RewardTrainConfig
+
+    # Frame 1: danger, corrective far from the recorded action; frame 4: danger, corrective within
+    # half a grid step of it (keeps its grid); the rest are not danger frames.
+    e0 = train_data.make_episode(tmp_path, "e0", danger=(1, 4), seed=3,
+                                 corrective={1: (0.2, -1.2), 4: (0.0, 0.0)})
+    ep = read_episode(e0)
+    from halo_jax.data.answers import read_answers
+    ans = read_answers(e0, num_frames=len(ep))
+    ans.corrective[4] = (ep.v[4] + 0.1, ep.omega[4] - 0.1)  # 1/3 and 0.4 of a step away
+    from halo_jax.data.answers import write_answers
+    write_answers(e0, ans)
+    e1 = train_data.make_episode(tmp_path, "e1", seed=4)
+    plain = load_preference_dataset([e0, e1], config=DatasetConfig(val_fraction=0.5))
+    on = load_preference_dataset([e0, e1], config=DatasetConfig(val_fraction=0.5, danger_recorded_last=True))
+    rows = np.flatnonzero(on.episode_index == 0)
+    r1, r4 = rows[1], rows[4]
+    others = np.setdiff1d(np.arange(len(on)), [r1])
+    for name in ("actions", "rankings", "targets", "references"):
+        np.testing.assert_array_equal(getattr(on, name)[others], getattr(plain, name)[others])
+    # Frame 1: the plain grid's last-ranked slot now holds the recorded action ...
+    slot = int(plain.rankings[r1, -1])
+    recorded = np.array([ep.v[1], ep.omega[1]], np.float32)
+    np.testing.assert_allclose(on.actions[r1, slot], recorded)
+    keep = np.arange(25) != slot
+    np.testing.assert_array_equal(on.actions[r1, keep], plain.actions[r1, keep])
+    # ... and its ranking and targets are the preference module's on the changed set, the
+    # corrective action (the reference, index 12) first and the recorded action last.
+    acts, ref, a = jnp.asarray(on.actions[r1]), jnp.asarray([0.2, -1.2]), jnp.asarray(on.answers[r1])
+    np.testing.assert_array_equal(on.rankings[r1], np.asarray(preference_ranking(acts, ref, a[:4], a[4])))
+    np.testing.assert_allclose(on.targets[r1], np.asarray(preference_scores(acts, ref, a[:4], a[4])), rtol=1e-5)
+    assert on.rankings[r1, 0] == 12 and on.rankings[r1, -1] == slot
+    # Off, the option stays out of the configs runs write; on, it is recorded.
+    assert "danger_recorded_last" not in RewardTrainConfig().to_dict()["data"]
+    cfg = RewardTrainConfig(data=DatasetConfig(danger_recorded_last=True))
+    assert cfg.to_dict()["data"]["danger_recorded_last"] is True
+    assert RewardTrainConfig.from_dict(cfg.to_dict()) == cfg
+
+
 def test_split_is_by_episode_and_fixed_by_seed(tmp_path, train_data):
     eps = [train_data.make_episode(tmp_path, f"e{i}", t=3, seed=i, features=np.zeros((3, 256, 384))) for i in range(5)]
     a = load_preference_dataset(eps)

@@ -109,7 +109,7 @@ class DriveConfig:
             raise InputError(f"drives.oncoming_walkers: an integer >= 0, got {self.oncoming_walkers!r}")
         if self.lighting not in ("day", "varied"):
             raise InputError(f"drives.lighting: 'day' or 'varied', got {self.lighting!r}")
-        for name in ("start_jitter_m", "start_jitter_rad", "steer_noise"):
+        for name in ("start_jitter_m", "start_jitter_rad", "steer_noise", "danger_keep_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise InputError(f"drives.{name}: a finite number >= 0, got {v!r}")
@@ -358,6 +358,7 @@ class BenchmarkPreset:
             del d["geomnet"]
         if self.halo_weight == PAPER_HALO_WEIGHT:
             del d["halo_weight"]
+        d["reward"] = self.reward.to_dict()  # its dataset's options of ours only where set
         for loop in (d[k] for k in ("iql", "td3bc", "bc") if d[k] is not None):
             # IQL's beta and grid actor, in the configs of runs that set them
             if loop["beta"] == IQL_BETA:

@@ -124,6 +124,8 @@ CLASS_LABELS: dict[str, Label] = {
     "DatasetConfig.val_fraction": _paper("20 % validation split, appendix Reward Model Training and Table 4"),
     "DatasetConfig.seed": _ours("fixed split seed"),
     "DatasetConfig.nan_check_chunk": _ours("frames read at a time by the NaN scan"),
+    "DatasetConfig.danger_recorded_last": _ours("off: the paper's grid around the corrective action only; "
+                                                "on, measured no better (docs/benchmark.md)"),
     "ActionGridConfig.n_v": _paper(f"n_v = 5, {T3}"),
     "ActionGridConfig.n_w": _paper(f"n_omega = 5, {T3}"),
     "ActionGridConfig.v_res": _ours("Sec. 4.3 gives no grid spacing; 0.3 m/s"),

@@ -9,6 +9,10 @@ For every answered frame t of every episode:
 * ranking (25,) = `preference_ranking(...)` (reference first, then P(v, omega | U) descending);
 * targets (25,) = `preference_scores(...)` = lambda(U) P(v, omega | U), the focal term's target.
 
+With `DatasetConfig.danger_recorded_last` (ours, off) a danger frame's least preferred candidate
+is replaced by the recorded action, which the annotator flagged as leading into danger, and the
+ranking and targets are those of the changed set; the reference still ranks first.
+
 Features stay in their memory-mapped files (`features.npy`, float16 (T, 256, 384)); the dataset
 holds only the index (episode, frame) of each usable frame. The validation split is by episode
 (no frame of a validation episode is trained on), fixed by the seed.
@@ -39,19 +43,37 @@ class DatasetConfig:
       seed: seed of the by-episode split (ours: 0).
       grid: the candidate action grid around each reference (see `ActionGridConfig`).
       nan_check_chunk: frames read at a time when scanning features for NaN (ours: 256).
+      danger_recorded_last: on a danger frame, put the recorded action in place of the grid's
+        least preferred candidate (ours, off: the paper's grid around the corrective action
+        only). Its ranking and targets are the changed set's, so it ranks at or near the end.
+        A frame whose recorded action lies within half a grid step of the corrective one on both
+        axes keeps its grid.
     """
 
     val_fraction: float = 0.2
     seed: int = 0
     grid: ActionGridConfig = ActionGridConfig()
     nan_check_chunk: int = 256
+    danger_recorded_last: bool = False
+
+    def to_dict(self) -> dict:
+        """As `dataclasses.asdict`, leaving `danger_recorded_last` out when off, so configs
+        written before the option existed compare equal."""
+        d = dataclasses.asdict(self)
+        if not self.danger_recorded_last:
+            del d["danger_recorded_last"]
+        return d
 
 
-def preference_targets(references, answers, grid: ActionGridConfig = ActionGridConfig()):
+def preference_targets(references, answers, grid: ActionGridConfig = ActionGridConfig(), recorded=None):
     """Action grids, rankings and Pref targets for a batch of frames (host call, jitted inside).
 
     Args:
       references: (N, 2) reference actions; answers: (N, 5) bool [left, right, dec, acc, danger].
+      recorded: None, or (N, 2) recorded actions: on each danger frame whose recorded action is
+        more than half a grid step from the reference on either axis, it replaces the grid's
+        last-ranked candidate, and the frame's ranking and targets are the changed set's
+        (`DatasetConfig.danger_recorded_last`).
     Returns:
       actions (N, A, 2) float32, rankings (N, A) int32, targets (N, A) float32 as NumPy arrays.
     """
@@ -62,17 +84,25 @@ def preference_targets(references, answers, grid: ActionGridConfig = ActionGridC
 
     kw = dict(v_res=grid.v_res, w_res=grid.w_res)
 
+    def ranked(acts, ref, ans):
+        return (acts, preference_ranking(acts, ref, ans[:4], ans[4], **kw),
+                preference_scores(acts, ref, ans[:4], ans[4], **kw))
+
     @jax.jit
-    def one(ref, ans):
-        acts = grid.actions(ref)
-        rank = preference_ranking(acts, ref, ans[:4], ans[4], **kw)
-        pref = preference_scores(acts, ref, ans[:4], ans[4], **kw)
-        return acts, rank, pref
+    def one(ref, ans, rec):
+        acts, rank, pref = ranked(grid.actions(ref), ref, ans)
+        if rec is None:
+            return acts, rank, pref
+        apart = (jnp.abs(rec[0] - ref[0]) > 0.5 * grid.v_res) | (jnp.abs(rec[1] - ref[1]) > 0.5 * grid.w_res)
+        changed = ranked(acts.at[rank[-1]].set(rec), ref, ans)
+        return jax.tree.map(lambda c, a: jnp.where(ans[4] & apart, c, a), changed, (acts, rank, pref))
 
     if len(references) == 0:
         a = grid.size
         return (np.zeros((0, a, 2), np.float32), np.zeros((0, a), np.int32), np.zeros((0, a), np.float32))
-    acts, rank, pref = jax.vmap(one)(jnp.asarray(references, jnp.float32), jnp.asarray(answers, bool))
+    rec = None if recorded is None else jnp.asarray(recorded, jnp.float32)
+    acts, rank, pref = jax.vmap(one, in_axes=(0, 0, None if rec is None else 0))(
+        jnp.asarray(references, jnp.float32), jnp.asarray(answers, bool), rec)
     return np.asarray(acts), np.asarray(rank, np.int32), np.asarray(pref, np.float32)
 
 
@@ -185,7 +215,7 @@ def load_preference_dataset(episode_dirs: Sequence, model: RewardModelConfig = R
     dirs = tuple(Path(d) for d in episode_dirs)
     if not dirs:
         raise InputError("episodes: none given")
-    feats, ep_idx, fr_idx, refs, answers = [], [], [], [], []
+    feats, ep_idx, fr_idx, refs, answers, recs = [], [], [], [], [], []
     skipped = 0
     for e, d in enumerate(dirs):
         episode = read_episode(d)
@@ -220,6 +250,7 @@ def load_preference_dataset(episode_dirs: Sequence, model: RewardModelConfig = R
         ep_idx.append(np.full(len(frames), e, np.int32))
         fr_idx.append(frames.astype(np.int32))
         refs.append(ref)
+        recs.append(recorded[frames])
         answers.append(ans.answers[frames])
 
     val_eps = split_episodes(len(dirs), config.val_fraction, config.seed)
@@ -235,7 +266,8 @@ def load_preference_dataset(episode_dirs: Sequence, model: RewardModelConfig = R
                          + ", ".join(str(dirs[i]) for i in val_eps) + ")")
     refs = np.concatenate(refs).astype(np.float32)
     answers = np.concatenate(answers).astype(bool)
-    actions, rankings, targets = preference_targets(refs, answers, config.grid)
+    recorded = np.concatenate(recs).astype(np.float32) if config.danger_recorded_last else None
+    actions, rankings, targets = preference_targets(refs, answers, config.grid, recorded)
     return PreferenceDataset(
         episodes=dirs, features=tuple(feats), encoder=model.encoder, episode_index=ep_idx,
         frame_index=np.concatenate(fr_idx), references=refs, answers=answers, actions=actions,

@@ -128,7 +128,9 @@ class RewardTrainConfig:
             raise InputError(f"--micro-batch: must be >= 0 (0 = the whole batch), got {self.micro_batch}")
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        d["data"] = self.data.to_dict()  # its options of ours only where set
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "RewardTrainConfig":
