@@ -14,7 +14,12 @@ learned term and prints (JSON):
 - within a frame, over the reward model's candidate grid around the recorded action (`--frames`
   frames drawn without replacement, the same for every seed): each term's standard deviation
   across the candidates (mean over the frames) and the share of frames whose best candidate is
-  the same with and without the learned term.
+  the same with and without the learned term;
+- on the frames the oracle answered "danger" (with the corrective action it gave), what the
+  learned term says about the recorded action, which led into the danger, against the corrective
+  one: the mean of R_HALO(s, corrective) - R_HALO(s, recorded) in units of R_HALO's standard
+  deviation over the set, and the share of those frames where the corrective action scores
+  higher (the training set's danger frames: the reward model was trained on them).
 
 The split is checked: the goal terms plus lambda_halo R_HALO of the seed's reward bundle give the
 relabelled reward back (`max_abs_error`, float rounding). Bad input (no finished run, a missing or
@@ -52,6 +57,7 @@ def load_run(run) -> dict:
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise InputError(f"{index}: not the run's episode index ({type(err).__name__}: {err})") from None
     bank = np.concatenate([np.asarray(read_features(d)[0], np.float32) for d in dirs], 0)
+    danger, corrective = _danger_frames(dirs)
     from halo_jax.benchmark.presets import get_preset
 
     preset = get_preset(manifest["preset"])
@@ -69,7 +75,23 @@ def load_run(run) -> dict:
     # The weight the run relabelled with (a variant's, or the paper's when its config leaves it out).
     weight = manifest["config"].get("halo_weight", preset.halo_weight)
     return {"run": run, "bank": bank, "sets": sets, "others": others, "bundles": bundles,
+            "danger": danger, "corrective": corrective,
             "reward_config": dataclasses.replace(preset.reward_config("halo"), halo_weight=weight)}
+
+
+def _danger_frames(dirs):
+    """Per frame of the bank (the episodes' frames, concatenated in order): whether the oracle
+    answered "danger" and gave a corrective action, and that action ((N, 2), NaN elsewhere)."""
+    from halo_jax.data.answers import read_answers
+    from halo_jax.data.episode import read_episode
+
+    flags, actions = [], []
+    for d in dirs:
+        ans = read_answers(d, num_frames=len(read_episode(d)))
+        ok = ans.answered & ans.answers[:, 4] & np.all(np.isfinite(ans.corrective), axis=-1)
+        flags.append(ok)
+        actions.append(np.where(ok[:, None], ans.corrective, np.nan).astype(np.float32))
+    return np.concatenate(flags), np.concatenate(actions)
 
 
 def _same_transitions(a, b) -> bool:
@@ -108,8 +130,11 @@ def reward_terms(ctx: dict, frames: int = 1024) -> dict:
         scorer = load_reward(ctx["bundles"][s])  # its model's score and its candidate grid
         score = scorer.score
 
+        def raw(feats, actions, *_):
+            return np.asarray(score(feats, actions), np.float32)
+
         def learned_term(feats, actions, *_):
-            return cfg.halo_weight * np.asarray(score(feats, actions), np.float32)
+            return cfg.halo_weight * raw(feats, actions)
 
         goal = _rewards(t, ctx["bank"], goal_terms, cfg)
         learned = _rewards(t, ctx["bank"], learned_term, cfg)
@@ -128,6 +153,15 @@ def reward_terms(ctx: dict, frames: int = 1024) -> dict:
         row.update({"grid_std_goal_terms": float(g.std(1).mean()), "grid_std_learned_term": float(h.std(1).mean()),
                     "grid_same_best_candidate": float(np.mean(np.argmax(g, 1) == np.argmax(g + h, 1)))})
         out["frames_in_the_grid_check"] = int(len(idx))
+        on = np.flatnonzero(ctx["danger"][t.frame])
+        row["danger_transitions"] = int(len(on))
+        if len(on):
+            sub = t.select(on)
+            both = np.stack([sub.action, ctx["corrective"][sub.frame]], axis=1)  # (n, 2 actions, 2)
+            gap = np.diff(_rewards(sub, ctx["bank"], raw, cfg, both), axis=1)[:, 0]
+            sd = float(_rewards(t, ctx["bank"], raw, cfg).std())
+            row.update({"danger_corrective_minus_recorded_sd": float(gap.mean() / sd),
+                        "danger_corrective_above_recorded": float(np.mean(gap > 0))})
         out["seeds"][str(s)] = row
     keys = [k for k, v in next(iter(out["seeds"].values())).items() if isinstance(v, float)]
     out["mean"] = {k: float(np.mean([r[k] for r in out["seeds"].values()])) for k in keys

@@ -878,6 +878,25 @@ def test_reward_terms_split_the_runs_halo_reward(tiny_run, load_script, tmp_path
         assert row["corr_with_her"] == pytest.approx(float(np.corrcoef(t.reward, ctx["others"]["her"].reward)[0, 1]))
         assert 0.0 <= row["grid_same_best_candidate"] <= 1.0 and row["grid_std_goal_terms"] > 0.0
     assert got["mean"]["std_goal_terms"] == pytest.approx(np.mean([r["std_goal_terms"] for r in got["seeds"].values()]))
+    # The danger frames, from the answers files themselves: the corrective action against the
+    # recorded one, each scored by the seed's bundle.
+    flags, corrective = [], []
+    for e in json.loads((out / "episodes" / "index.json").read_text())["episodes"]:
+        for f in json.loads((out / "episodes" / e["episode"] / "answers.json").read_text())["frames"]:
+            flags.append(bool(f["danger"]) and f["corrective"] is not None)
+            corrective.append(f["corrective"] if f["corrective"] is not None else [np.nan, np.nan])
+    flags, corrective = np.asarray(flags), np.asarray(corrective, np.float32)
+    assert len(flags) == len(ctx["bank"]) and flags.any()
+    for s, t in ctx["sets"].items():
+        row, on = got["seeds"][str(s)], np.flatnonzero(flags[t.frame])
+        assert row["danger_transitions"] == len(on) > 0
+        score = load_reward(ctx["bundles"][s]).score
+        f = ctx["bank"][t.frame[on]]
+        gap = (np.asarray(score(f, corrective[t.frame[on]][:, None]))[:, 0]
+               - np.asarray(score(f, t.action[on][:, None]))[:, 0])
+        sd = np.asarray(score(ctx["bank"][t.frame], t.action[:, None]))[:, 0].std()
+        assert row["danger_corrective_minus_recorded_sd"] == pytest.approx(float(gap.mean() / sd), rel=1e-3, abs=1e-5)
+        assert row["danger_corrective_above_recorded"] == pytest.approx(float(np.mean(gap > 0)))
     copy = tmp_path / "run"
     shutil.copytree(out, copy)
     (copy / "offline" / "halo_seed0.npz").write_bytes(b"not a zip")
