@@ -56,8 +56,9 @@ def load_run(run) -> dict:
         dirs = [run / "episodes" / e["episode"] for e in json.loads(index.read_text())["episodes"]]
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise InputError(f"{index}: not the run's episode index ({type(err).__name__}: {err})") from None
-    bank = np.concatenate([np.asarray(read_features(d)[0], np.float32) for d in dirs], 0)
-    danger, corrective = _danger_frames(dirs)
+    feats = [np.asarray(read_features(d)[0], np.float32) for d in dirs]
+    bank = np.concatenate(feats, 0)
+    danger, corrective = _danger_frames(dirs, [len(f) for f in feats])
     from halo_jax.benchmark.presets import get_preset
 
     preset = get_preset(manifest["preset"])
@@ -79,15 +80,15 @@ def load_run(run) -> dict:
             "reward_config": dataclasses.replace(preset.reward_config("halo"), halo_weight=weight)}
 
 
-def _danger_frames(dirs):
-    """Per frame of the bank (the episodes' frames, concatenated in order): whether the oracle
-    answered "danger" and gave a corrective action, and that action ((N, 2), NaN elsewhere)."""
+def _danger_frames(dirs, lengths):
+    """Per frame of the bank (the episodes' frames, `lengths` of them each, concatenated in
+    order): whether the oracle answered "danger" and gave a corrective action, and that action
+    ((N, 2), NaN elsewhere)."""
     from halo_jax.data.answers import read_answers
-    from halo_jax.data.episode import read_episode
 
     flags, actions = [], []
-    for d in dirs:
-        ans = read_answers(d, num_frames=len(read_episode(d)))
+    for d, n in zip(dirs, lengths):
+        ans = read_answers(d, num_frames=n)
         ok = ans.answered & ans.answers[:, 4] & np.all(np.isfinite(ans.corrective), axis=-1)
         flags.append(ok)
         actions.append(np.where(ok[:, None], ans.corrective, np.nan).astype(np.float32))
@@ -137,7 +138,8 @@ def reward_terms(ctx: dict, frames: int = 1024) -> dict:
             return cfg.halo_weight * raw(feats, actions)
 
         goal = _rewards(t, ctx["bank"], goal_terms, cfg)
-        learned = _rewards(t, ctx["bank"], learned_term, cfg)
+        scores = _rewards(t, ctx["bank"], raw, cfg)  # R_HALO of the recorded actions
+        learned = cfg.halo_weight * scores
         row = {"transitions": len(t), "max_abs_error": float(np.max(np.abs(goal + learned - t.reward))),
                "std_goal_terms": float(goal.std()), "std_learned_term": float(learned.std()),
                "goal_terms_share_of_variance": float(goal.var() / t.reward.var())}
@@ -159,8 +161,7 @@ def reward_terms(ctx: dict, frames: int = 1024) -> dict:
             sub = t.select(on)
             both = np.stack([sub.action, ctx["corrective"][sub.frame]], axis=1)  # (n, 2 actions, 2)
             gap = np.diff(_rewards(sub, ctx["bank"], raw, cfg, both), axis=1)[:, 0]
-            sd = float(_rewards(t, ctx["bank"], raw, cfg).std())
-            row.update({"danger_corrective_minus_recorded_sd": float(gap.mean() / sd),
+            row.update({"danger_corrective_minus_recorded_sd": float(gap.mean() / scores.std()),
                         "danger_corrective_above_recorded": float(np.mean(gap > 0))})
         out["seeds"][str(s)] = row
     keys = [k for k, v in next(iter(out["seeds"].values())).items() if isinstance(v, float)]
